@@ -1,0 +1,111 @@
+"""The one interface: a field.
+
+``rgb, sigma = field(x, d)`` for points ``x: [P, 3]`` and unit directions
+``d: [P, 3]``; ``rgb`` in [0, 1], ``sigma >= 0`` (activated, physical units:
+per world unit of length).  Plus what the system needs to account for it: its
+resolution, its parameter groups, the FLOPs it spends per point, and the
+constructor arguments that rebuild it from a checkpoint.
+
+A field may *report* auxiliary losses and statistics from its forward pass
+(the mixture of experts reports its L_rw-aux and per-expert point counts); the
+trainer adds every reported loss and logs every reported statistic without
+knowing which field produced them.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor, nn
+
+
+class Field(nn.Module):
+    """Base class of every radiance field (experts and mixtures alike)."""
+
+    family: ClassVar[str] = "field"
+
+    def __init__(self, aabb: Tensor | list) -> None:
+        super().__init__()
+        self.register_buffer("aabb", torch.as_tensor(aabb, dtype=torch.float32).reshape(2, 3).clone())
+        self.cost_name = self.family
+        self._reported_losses: dict[str, Tensor] = {}
+        self._reported_stats: dict[str, float] = {}
+        self._init_kwargs: dict[str, Any] = {}
+
+    # ---- the contract -------------------------------------------------------------------------
+    def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def density(self, x: Tensor) -> Tensor:  # pragma: no cover - abstract
+        """Activated density alone, [P]: cheaper than a full forward for most fields."""
+        raise NotImplementedError
+
+    def skip_density(self, x: Tensor) -> Tensor:
+        """A density the renderer may use to skip empty space and spent rays before the full
+        forward pass.  Defaults to :meth:`density`; the mixture answers with its density filter."""
+        return self.density(x)
+
+    def resolution(self) -> dict[str, Any]:  # pragma: no cover - abstract
+        """What "resolution" means for this family.  Must hold ``voxel_grid``: [nx, ny, nz] of the
+        finest grid the field resolves; the sampling step is set in units of its voxels."""
+        raise NotImplementedError
+
+    @classmethod
+    def scale_capacity(cls, kwargs: dict[str, Any], factor: float) -> dict[str, Any]:  # pragma: no cover
+        """Constructor kwargs for a field of this family with about ``factor`` times the
+        parameters of one built from ``kwargs`` (how the M experts of a mixture are sized)."""
+        raise NotImplementedError(f"{cls.__name__} does not say how to scale its capacity")
+
+    def flops_per_point(self) -> dict[str, float]:  # pragma: no cover - abstract
+        """{"forward": FLOPs of one full evaluation, "density": FLOPs of ``density`` alone}."""
+        raise NotImplementedError
+
+    def param_groups(self) -> list[dict[str, Any]]:
+        """Optimizer groups: dicts with ``name``, ``params`` and ``lr``."""
+        return [{"name": "all", "params": list(self.parameters()), "lr": 1e-3}]
+
+    def regularization(self) -> dict[str, Tensor]:
+        """Losses that depend on the parameters alone (TV, L1 on factors), already weighted."""
+        return {}
+
+    def update_schedule(self, step: int) -> bool:
+        """Called by the trainer before each step.  Returns True if the set or shape of
+        parameters changed (e.g. a grid was upsampled), so the optimizer must be rebuilt."""
+        return False
+
+    def counted_tensors(self) -> dict[str, Tensor]:
+        """Tensors whose non-zero entries make ||w||_0: every parameter, by default."""
+        return dict(self.named_parameters())
+
+    def extra_images(self, render_view) -> dict[str, Tensor]:
+        """Pictures beside the renders of a test view ([H, W, 3] in [0, 1], by name).
+        ``render_view(field)`` renders the current view with any field; none by default."""
+        return {}
+
+    # ---- checkpoints -----------------------------------------------------------------------------
+    def init_kwargs(self) -> dict[str, Any]:
+        """Constructor arguments that rebuild a field of the current shapes."""
+        return dict(self._init_kwargs)
+
+    # ---- reports -----------------------------------------------------------------------------------
+    def report_loss(self, name: str, value: Tensor) -> None:
+        self._reported_losses[name] = value
+
+    def report_stat(self, name: str, value: float) -> None:
+        self._reported_stats[name] = float(value)
+
+    def collect_reports(self) -> tuple[dict[str, Tensor], dict[str, float]]:
+        """Losses and statistics reported since the last call (and forget them)."""
+        losses, stats = self._reported_losses, self._reported_stats
+        self._reported_losses, self._reported_stats = {}, {}
+        return losses, stats
+
+    # ---- helpers for subclasses ------------------------------------------------------------------
+    def normalize(self, x: Tensor) -> Tensor:
+        """World coordinates to [-1, 1]^3 over the field's box (the grid_sample convention)."""
+        lo, hi = self.aabb[0].to(x.dtype), self.aabb[1].to(x.dtype)
+        return (x - lo) / (hi - lo) * 2.0 - 1.0
+
+    def num_parameters(self) -> int:
+        return sum(t.numel() for t in self.counted_tensors().values())

@@ -1,0 +1,54 @@
+"""Self-describing checkpoints: class, constructor arguments and state, so a
+field loads without the config that made it (TensoRF's habit)."""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from moenerf.fields.base import Field
+
+FORMAT_VERSION = 1
+
+
+def field_record(field: Field) -> dict[str, Any]:
+    cls = type(field)
+    return {
+        "class": f"{cls.__module__}.{cls.__qualname__}",
+        "family": field.family,
+        "kwargs": field.init_kwargs(),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in field.state_dict().items()},
+    }
+
+
+def field_from_record(record: dict[str, Any], map_location: str | torch.device = "cpu") -> Field:
+    module_name, _, cls_name = record["class"].rpartition(".")
+    cls = getattr(importlib.import_module(module_name), cls_name)
+    field = cls(**record["kwargs"])
+    field.load_state_dict(record["state_dict"])
+    return field.to(map_location)
+
+
+def save_checkpoint(path: str | Path, field: Field, **extra: Any) -> None:
+    """Write atomically (temp file + rename) so a kill mid-write never leaves a torn checkpoint."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format_version": FORMAT_VERSION, "field": field_record(field), **extra}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[Field, dict[str, Any]]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    payload = torch.load(path, map_location="cpu", weights_only=False)
+    if payload.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: checkpoint format {payload.get('format_version')!r}, expected {FORMAT_VERSION}")
+    field = field_from_record(payload["field"], map_location)
+    extra = {k: v for k, v in payload.items() if k not in ("field", "format_version")}
+    return field, extra

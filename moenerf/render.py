@@ -1,0 +1,213 @@
+"""Samples along rays and packed volume rendering (the paper's Eq. 1).
+
+The renderer takes any :class:`~moenerf.fields.base.Field` as a callback and
+knows nothing about experts or gates.  Samples stay *packed*: one flat list of
+points with the id of the ray each lies on (sorted by ray), a variable number
+per ray, never padded to the longest ray.
+
+Numerics.  alpha_i = -expm1(-sigma_i * delta_i) is exact for tiny optical
+depths.  Transmittance T_i = exp(-sum_{j<i} sigma_j delta_j) is computed from
+an exclusive per-ray sum of optical depths taken in float64 and exponentiated
+-- a sum of non-negative numbers and an exp of a non-positive one, so it lies
+in [0, 1] and cannot underflow into NaN the way a cumulative *product* of
+(1 - alpha) followed by a division can.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from moenerf.cameras import ray_aabb_intersect
+
+# Optical depth above which a sample is opaque to float64 precision (exp(-800) == 0);
+# clamping keeps sigma=inf or 1e30 finite without changing a rendered value.
+MAX_OPTICAL_DEPTH = 800.0
+
+
+@dataclass
+class Samples:
+    """Packed samples.  positions/directions: [S, 3]; ray_ids, t, deltas: [S]; ray_ids sorted."""
+
+    positions: Tensor
+    directions: Tensor
+    ray_ids: Tensor
+    t: Tensor
+    deltas: Tensor
+    num_rays: int
+
+    def __len__(self) -> int:
+        return int(self.ray_ids.shape[0])
+
+    def select(self, keep: Tensor) -> "Samples":
+        """Keep a subset (a boolean mask or sorted indices); order, hence ray sorting, is preserved."""
+        return Samples(
+            self.positions[keep], self.directions[keep], self.ray_ids[keep], self.t[keep], self.deltas[keep], self.num_rays
+        )
+
+
+@dataclass
+class RenderSettings:
+    """How rays are sampled and composited.
+
+    step_size:       world units between samples (see :func:`step_from_voxels`)
+    skip_threshold:  samples whose alpha, or whose rendering weight under ``field.skip_density``,
+                     is at or below this are dropped before the full forward (empty space and
+                     spent rays); 0 disables skipping
+    max_samples:     cap per ray (a safety net for tiny steps)
+    """
+
+    step_size: float
+    near: float
+    far: float
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    skip_threshold: float = 1e-4
+    max_samples: int = 1024
+
+
+@dataclass
+class RenderOutput:
+    rgb: Tensor  # [R, 3], background composited
+    depth: Tensor  # [R], expected ray depth over the rendered weights
+    opacity: Tensor  # [R], accumulated alpha
+    weights: Tensor  # [S], per-sample rendering weight
+    samples: Samples  # what was actually evaluated
+
+
+def step_from_voxels(aabb: Tensor, grid_shape: list[int] | tuple[int, ...], ratio: float) -> float:
+    """A step of ``ratio`` voxels of the given grid, as DVGO's ``stepsize`` (0.5 by default)."""
+    voxel = ((aabb[1] - aabb[0]) / torch.as_tensor(grid_shape, dtype=aabb.dtype)).mean()
+    return float(voxel) * ratio
+
+
+def sample_uniform(
+    origins: Tensor,
+    dirs: Tensor,
+    aabb: Tensor,
+    near: float,
+    far: float,
+    step: float,
+    max_samples: int = 1024,
+    jitter: Tensor | None = None,
+) -> Samples:
+    """Uniform samples inside [near, far] clipped to the box, at interval midpoints.
+
+    A ray that misses the box gets no sample.  ``jitter`` ([R] in [0, 1)) shifts each
+    ray's samples by a fraction of a step (training-time anti-aliasing).
+    """
+    if step <= 0:
+        raise ValueError(f"step size must be positive, got {step}")
+    num_rays = origins.shape[0]
+    t_box_near, t_box_far = ray_aabb_intersect(origins, dirs, aabb.to(origins.dtype))
+    t_start = t_box_near.clamp(min=near)
+    t_end = t_box_far.clamp(max=far)
+    if jitter is not None:
+        t_start = t_start + jitter.to(t_start.dtype) * step
+    length = (t_end - t_start).clamp(min=0)
+    counts = torch.ceil(length / step).clamp(max=max_samples).to(torch.long)
+    counts = torch.where(length > 0, counts, torch.zeros_like(counts))
+    total = int(counts.sum())
+    ray_ids = torch.repeat_interleave(torch.arange(num_rays, device=origins.device), counts)
+    starts = torch.cumsum(counts, 0) - counts
+    k = torch.arange(total, device=origins.device) - starts[ray_ids]
+    t0 = t_start[ray_ids] + k.to(origins.dtype) * step
+    t1 = torch.minimum(t0 + step, t_end[ray_ids])
+    deltas = (t1 - t0).clamp(min=0)
+    t_mid = 0.5 * (t0 + t1)
+    positions = origins[ray_ids] + dirs[ray_ids] * t_mid[:, None]
+    return Samples(positions, dirs[ray_ids], ray_ids, t_mid, deltas, num_rays)
+
+
+def alpha_from_density(sigma: Tensor, deltas: Tensor) -> Tensor:
+    return -torch.expm1(-(sigma * deltas).clamp(min=0, max=MAX_OPTICAL_DEPTH))
+
+
+def transmittance(sigma: Tensor, deltas: Tensor, ray_ids: Tensor, num_rays: int) -> Tensor:
+    """T_i = exp(-sum_{j<i, same ray} sigma_j delta_j) for packed samples sorted by ray."""
+    tau = (sigma * deltas).clamp(min=0, max=MAX_OPTICAL_DEPTH).to(torch.float64)
+    if tau.numel() == 0:
+        return tau.to(sigma.dtype)
+    inclusive = torch.cumsum(tau, 0)
+    counts = torch.bincount(ray_ids, minlength=num_rays)
+    starts = torch.cumsum(counts, 0) - counts
+    before = torch.cat([inclusive.new_zeros(1), inclusive])[starts]  # total optical depth before each ray
+    exclusive = (inclusive - tau - before[ray_ids]).clamp(min=0)
+    return torch.exp(-exclusive).to(sigma.dtype)
+
+
+def segment_sum(values: Tensor, ray_ids: Tensor, num_rays: int) -> Tensor:
+    out = values.new_zeros((num_rays,) + tuple(values.shape[1:]))
+    return out.index_add_(0, ray_ids, values)
+
+
+def composite(
+    rgb: Tensor, sigma: Tensor, samples: Samples, background: Tensor | tuple[float, float, float]
+) -> RenderOutput:
+    """Eq. 1 over packed samples, plus depth, opacity and background compositing."""
+    n = samples.num_rays
+    alpha = alpha_from_density(sigma, samples.deltas)
+    weights = transmittance(sigma, samples.deltas, samples.ray_ids, n) * alpha
+    color = segment_sum(weights[:, None] * rgb, samples.ray_ids, n)
+    opacity = segment_sum(weights, samples.ray_ids, n)
+    depth = segment_sum(weights * samples.t, samples.ray_ids, n)
+    bg = torch.as_tensor(background, dtype=color.dtype, device=color.device)
+    color = color + (1.0 - opacity).clamp(min=0)[:, None] * bg
+    return RenderOutput(color, depth, opacity, weights, samples)
+
+
+@torch.no_grad()
+def skip_empty(field, samples: Samples, threshold: float) -> Samples:
+    """Drop samples whose alpha under ``field.skip_density`` is <= threshold, then those whose
+    rendering weight is <= threshold (a spent ray): DVGO's two-stage fast skip."""
+    if threshold <= 0 or len(samples) == 0:
+        return samples
+    alpha = alpha_from_density(field.skip_density(samples.positions), samples.deltas)
+    keep = alpha > threshold
+    samples, alpha = samples.select(keep), alpha[keep]
+    if len(samples) == 0:
+        return samples
+    sigma_proxy = -torch.log1p(-alpha.clamp(max=1 - 1e-7)) / samples.deltas.clamp(min=1e-30)
+    weights = transmittance(sigma_proxy, samples.deltas, samples.ray_ids, samples.num_rays) * alpha
+    return samples.select(weights > threshold)
+
+
+def render_rays(
+    field,
+    origins: Tensor,
+    dirs: Tensor,
+    settings: RenderSettings,
+    occupancy=None,
+    jitter: Tensor | None = None,
+) -> RenderOutput:
+    """Sample, skip, evaluate the field on what is left, composite."""
+    samples = sample_uniform(
+        origins, dirs, field.aabb, settings.near, settings.far, settings.step_size, settings.max_samples, jitter
+    )
+    if occupancy is not None and len(samples):
+        samples = samples.select(occupancy.query(samples.positions))
+    samples = skip_empty(field, samples, settings.skip_threshold)
+    rgb, sigma = field(samples.positions, samples.directions)
+    return composite(rgb, sigma, samples, settings.background)
+
+
+@torch.no_grad()
+def render_image(
+    field, origins: Tensor, dirs: Tensor, settings: RenderSettings, occupancy=None, chunk: int = 8192
+) -> dict[str, Tensor]:
+    """Render many rays in chunks without gradients.  Returns rgb [R,3], depth [R], opacity [R]
+    and the number of samples the field evaluated."""
+    rgbs, depths, opacities, evaluated = [], [], [], 0
+    for s in range(0, origins.shape[0], chunk):
+        out = render_rays(field, origins[s : s + chunk], dirs[s : s + chunk], settings, occupancy)
+        rgbs.append(out.rgb)
+        depths.append(out.depth)
+        opacities.append(out.opacity)
+        evaluated += len(out.samples)
+    return {
+        "rgb": torch.cat(rgbs),
+        "depth": torch.cat(depths),
+        "opacity": torch.cat(opacities),
+        "num_samples": evaluated,
+    }
