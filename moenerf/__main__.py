@@ -1,0 +1,5 @@
+import sys
+
+from moenerf.cli import main
+
+sys.exit(main())

@@ -1,0 +1,224 @@
+"""The optimisation loop: random ray batches over all training pixels.
+
+Works for any field -- a single expert or a mixture -- because it only uses the
+field interface: it adds every loss the field reports and every regulariser it
+declares, logs every statistic it reports, rebuilds the optimizer when the
+field's schedule changes its parameters, and refreshes an occupancy grid from
+``field.skip_density`` to skip empty space.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field as dc_field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from tqdm.auto import tqdm
+
+from moenerf.cameras import ray_aabb_intersect
+from moenerf.data.scene import Scene
+from moenerf.fields.base import Field
+from moenerf.fields.checkpoint import field_from_record, field_record
+from moenerf.occupancy import OccupancyGrid
+from moenerf.render import RenderSettings, render_rays, step_from_voxels
+
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+@dataclass
+class TrainConfig:
+    """steps: optimisation steps; batch_rays: rays per step; lr_decay: the factor every group's
+    learning rate is multiplied by over the whole run (exponential); step_ratio: sample step in
+    voxels of the field's finest grid; skip_threshold: see RenderSettings; occupancy_every /
+    occupancy_start: refresh period / first refresh of the empty-space grid (0 disables);
+    checkpoint_every: period of resumable checkpoints (0: only at the end); max_seconds: stop
+    early after this much training time (0: no limit); opacity_entropy_weight: weight of the
+    binary entropy of each ray's opacity (DVGO's ``weight_entropy_last``), which drives the
+    density of empty space towards zero so the occupancy grid can skip it."""
+
+    steps: int = 3000
+    batch_rays: int = 4096
+    lr_decay: float = 0.1
+    step_ratio: float = 0.5
+    skip_threshold: float = 1e-4
+    occupancy_resolution: int = 96
+    occupancy_every: int = 500
+    occupancy_start: int = 500
+    jitter: bool = True
+    opacity_entropy_weight: float = 1e-3
+    checkpoint_every: int = 1000
+    log_every: int = 50
+    seed: int = 0
+    progress: bool = True
+    max_seconds: float = 0.0
+
+
+@dataclass
+class TrainResult:
+    field: Field
+    start_step: int  # the step training (re)started from: > 0 means it resumed from a checkpoint
+    steps_run: int  # optimisation steps executed by this call
+    final_step: int
+    seconds: float  # training wall time of this call
+    total_seconds: float  # including the time recorded in a resumed checkpoint
+    history: list[dict[str, float]] = dc_field(default_factory=list)
+
+
+def render_settings_for(field: Field, scene: Scene, step_ratio: float, skip_threshold: float) -> RenderSettings:
+    step = step_from_voxels(field.aabb.cpu(), field.resolution()["voxel_grid"], step_ratio)
+    return RenderSettings(step, scene.near, scene.far, scene.background, skip_threshold)
+
+
+def training_rays(scene: Scene, aabb: torch.Tensor, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """All training pixels' rays and colours, minus rays that miss the box (no signal when the
+    background is known, as TensoRF does)."""
+    split = scene.split("train")
+    origins, dirs = split.rays()
+    origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)
+    target = split.images.reshape(-1, 3)
+    t0, t1 = ray_aabb_intersect(origins, dirs, aabb.cpu())
+    hit = torch.minimum(t1, torch.tensor(scene.far)) > torch.maximum(t0, torch.tensor(scene.near))
+    return origins[hit].to(device), dirs[hit].to(device), target[hit].to(device)
+
+
+def build_optimizer(field: Field, base_lrs: dict[str, float] | None = None) -> torch.optim.Optimizer:
+    groups = field.param_groups()
+    for g in groups:
+        g["initial_lr"] = g["lr"] if base_lrs is None else base_lrs.get(g["name"], g["lr"])
+    kwargs: dict[str, Any] = {"betas": (0.9, 0.99)}
+    try:
+        return torch.optim.Adam(groups, fused=True, **kwargs)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(groups, **kwargs)
+
+
+def _set_lr(optimizer: torch.optim.Optimizer, step: int, cfg: TrainConfig) -> None:
+    factor = cfg.lr_decay ** (step / max(cfg.steps, 1))
+    for g in optimizer.param_groups:
+        g["lr"] = g["initial_lr"] * factor
+
+
+def save_training_state(path: Path, field: Field, optimizer, step: int, seconds: float, occupancy, history, generator) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format_version": 1,
+        "field": field_record(field),
+        "optimizer": optimizer.state_dict(),
+        "step": step,
+        "seconds": seconds,
+        "occupancy": occupancy.state_dict() if occupancy is not None else None,
+        "history": history,
+        "rng": generator.get_state(),
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)  # atomic: a kill mid-write leaves the previous checkpoint intact
+
+
+def train_field(
+    field: Field,
+    scene: Scene,
+    cfg: TrainConfig,
+    out_dir: str | Path | None = None,
+    on_log: Callable[[int, dict[str, float]], None] | None = None,
+) -> TrainResult:
+    """Train ``field`` on ``scene``'s train split.  With ``out_dir``, checkpoints every
+    ``cfg.checkpoint_every`` steps and at the end, and resumes from ``out_dir/checkpoint.pt``
+    when one exists (the returned field is then the resumed one)."""
+    device = field.aabb.device
+    generator = torch.Generator(device="cpu").manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    ckpt_path = Path(out_dir) / CHECKPOINT_NAME if out_dir is not None else None
+
+    start_step, prior_seconds, history, occupancy = 0, 0.0, [], None
+    optimizer = build_optimizer(field)
+    if ckpt_path is not None and ckpt_path.is_file():
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        field = field_from_record(state["field"], device)
+        optimizer = build_optimizer(field)
+        optimizer.load_state_dict(state["optimizer"])
+        start_step, prior_seconds, history = state["step"], state["seconds"], state["history"]
+        generator.set_state(state["rng"])
+        if state["occupancy"] is not None:
+            occupancy = OccupancyGrid.from_state_dict(state["occupancy"])
+    field.train()
+
+    origins, dirs, target = training_rays(scene, field.aabb, device)
+    if origins.shape[0] == 0:
+        raise ValueError(f"scene {scene.name!r}: no training ray hits the scene box {field.aabb.tolist()}")
+    settings = render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold)
+
+    t_begin = time.perf_counter()
+    step = start_step
+    bar = tqdm(total=cfg.steps, initial=start_step, disable=not cfg.progress, desc=f"train {field.family}", dynamic_ncols=True)
+    window_rays, window_t = 0, time.perf_counter()
+    try:
+        while step < cfg.steps:
+            if field.update_schedule(step):
+                lrs = {g["name"]: g["initial_lr"] for g in optimizer.param_groups}
+                optimizer = build_optimizer(field, lrs)
+                settings = render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold)
+            if cfg.occupancy_every > 0 and step >= cfg.occupancy_start and (step - cfg.occupancy_start) % cfg.occupancy_every == 0:
+                occupancy = occupancy or OccupancyGrid(field.aabb, cfg.occupancy_resolution)
+                field.eval()
+                occupancy.update(field.skip_density, settings.step_size, cfg.skip_threshold)
+                field.train()
+            _set_lr(optimizer, step, cfg)
+
+            idx = torch.randint(0, origins.shape[0], (cfg.batch_rays,), generator=generator).to(device)
+            jitter = torch.rand(cfg.batch_rays, generator=generator).to(device) if cfg.jitter else None
+            out = render_rays(field, origins[idx], dirs[idx], settings, occupancy, jitter)
+            mse = torch.mean((out.rgb - target[idx]) ** 2)
+            losses, stats = field.collect_reports()
+            losses.update(field.regularization())
+            if cfg.opacity_entropy_weight > 0:
+                o = out.opacity.clamp(1e-6, 1 - 1e-6)
+                entropy = -(o * torch.log(o) + (1 - o) * torch.log(1 - o)).mean()
+                losses["opacity_entropy"] = cfg.opacity_entropy_weight * entropy
+            loss = mse + sum(losses.values()) if losses else mse
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            window_rays += cfg.batch_rays
+
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                now = time.perf_counter()
+                psnr = -10.0 * math.log10(max(float(mse.detach()), 1e-10))
+                record = {
+                    "step": step,
+                    "loss": float(loss),
+                    "mse": float(mse),
+                    "psnr": psnr,
+                    "rays_per_s": window_rays / max(now - window_t, 1e-9),
+                    "samples_per_ray": len(out.samples) / cfg.batch_rays,
+                    "seconds": prior_seconds + now - t_begin,
+                    **{f"loss/{k}": float(v) for k, v in losses.items()},
+                    **{f"stat/{k}": v for k, v in stats.items()},
+                }
+                if occupancy is not None:
+                    record["occupied_fraction"] = float(occupancy.occupied.float().mean())
+                history.append(record)
+                if on_log is not None:
+                    on_log(step, record)
+                bar.set_postfix(loss=f"{record['loss']:.4f}", psnr=f"{psnr:.2f}", rays_s=f"{record['rays_per_s']:.0f}")
+                window_rays, window_t = 0, now
+            bar.update(1)
+            if ckpt_path is not None and cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0 and step < cfg.steps:
+                save_training_state(ckpt_path, field, optimizer, step, prior_seconds + time.perf_counter() - t_begin, occupancy, history, generator)
+            if cfg.max_seconds > 0 and prior_seconds + time.perf_counter() - t_begin >= cfg.max_seconds:
+                break
+    finally:
+        bar.close()
+    seconds = time.perf_counter() - t_begin
+    if ckpt_path is not None:
+        save_training_state(ckpt_path, field, optimizer, step, prior_seconds + seconds, occupancy, history, generator)
+    field.eval()
+    return TrainResult(field, start_step, step - start_step, step, seconds, prior_seconds + seconds, history)
+
+
+def config_dict(cfg: TrainConfig) -> dict[str, Any]:
+    return asdict(cfg)

@@ -1,0 +1,107 @@
+"""The DVGO-style dense-grid expert."""
+
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from moenerf import cost
+from moenerf.fields import build_field, families
+from moenerf.fields.checkpoint import load_checkpoint, save_checkpoint
+from moenerf.fields.dense_grid import DenseGridField, grid_shape_for_budget
+
+AABB = [[-1.0, -1.0, -0.5], [1.0, 1.0, 0.5]]
+
+
+def small(**kw):
+    return build_field("dense", aabb=AABB, num_voxels=16**3, **kw)
+
+
+def test_registered_and_built_by_name():
+    assert families()["dense"] is DenseGridField
+    with pytest.raises(ValueError, match="unknown expert family 'nope'"):
+        build_field("nope", aabb=AABB)
+
+
+def test_voxel_budget_gives_cubic_voxels_over_the_box():
+    shape = grid_shape_for_budget(torch.tensor(AABB), 32 * 32 * 16)
+    assert shape == [32, 32, 16]
+
+
+def test_density_is_physical_and_starts_at_alpha_init():
+    f = small(alpha_init=1e-2)
+    x = torch.rand(10, 3) - 0.5
+    sigma = f.density(x)
+    # softplus(shift) = -log(1 - alpha_init): one voxel of travel has alpha == alpha_init
+    alpha_one_voxel = 1 - torch.exp(-sigma * f.voxel_size)
+    assert torch.allclose(alpha_one_voxel, torch.full_like(alpha_one_voxel, 1e-2), rtol=1e-4)
+
+
+def test_forward_shapes_ranges_and_empty_input():
+    f = small()
+    x, d = torch.rand(7, 3) - 0.5, torch.nn.functional.normalize(torch.randn(7, 3), dim=-1)
+    rgb, sigma = f(x, d)
+    assert rgb.shape == (7, 3) and sigma.shape == (7,)
+    assert ((rgb >= 0) & (rgb <= 1)).all() and (sigma >= 0).all()
+    rgb0, sigma0 = f(torch.zeros(0, 3), torch.zeros(0, 3))
+    assert rgb0.shape == (0, 3) and sigma0.shape == (0,)
+
+
+def test_flops_per_point_hand_count_and_flop_counter_agree():
+    f = build_field("dense", aabb=AABB, num_voxels=8**3, feature_channels=12, mlp_hidden=128, mlp_layers=2, view_freqs=4)
+    # grids: 2*8*1 (density) + 2*8*12 (features); MLP 39->128->128->3 at 2 FLOPs per MAC
+    hand = 16 + 192 + 2 * (39 * 128 + 128 * 128 + 128 * 3)
+    assert f.flops_per_point()["forward"] == hand
+    assert f.flops_per_point()["density"] == 16
+    x, d = torch.rand(64, 3) - 0.5, torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        f(x, d)
+    assert counter.get_total_flops() == 64 * 2 * (39 * 128 + 128 * 128 + 128 * 3)  # matmuls only
+    with cost.FlopMeter() as meter, torch.no_grad():
+        f(x, d)
+        f.density(x[:10])
+    assert meter.points == {"dense.forward": 64, "dense.density": 10}
+    assert meter.total_flops == 64 * hand + 10 * 16
+
+
+def test_progressive_upscaling_keeps_the_field_and_updates_kwargs():
+    f = build_field("dense", aabb=AABB, num_voxels=32**3 // 2, upsample_steps=[5])
+    before = f.resolution()["voxel_grid"]
+    x = torch.rand(50, 3) - 0.5
+    with torch.no_grad():
+        f.density_grid.grid.normal_()
+    sigma_before = f.density(x)
+    assert f.update_schedule(4) is False
+    assert f.update_schedule(5) is True
+    after = f.resolution()["voxel_grid"]
+    assert after[0] > before[0]
+    # trilinear resampling of a trilinear field: close, not exact
+    assert torch.corrcoef(torch.stack([sigma_before, f.density(x)]))[0, 1] > 0.9
+    rebuilt = DenseGridField(**f.init_kwargs())
+    assert rebuilt.resolution()["voxel_grid"] == after
+
+
+def test_checkpoint_round_trip_is_bit_identical(tmp_path):
+    f = small()
+    with torch.no_grad():
+        f.feature_grid.grid.normal_()
+        f.density_grid.grid.normal_()
+    save_checkpoint(tmp_path / "f.pt", f)
+    g, _ = load_checkpoint(tmp_path / "f.pt")
+    x, d = torch.rand(30, 3) - 0.5, torch.nn.functional.normalize(torch.randn(30, 3), dim=-1)
+    with torch.no_grad():
+        assert all(torch.equal(a, b) for a, b in zip(f(x, d), g(x, d)))
+
+
+def test_scale_capacity_doubles_the_parameters():
+    base = {"num_voxels": 20**3}
+    a = build_field("dense", aabb=AABB, **base)
+    b = build_field("dense", aabb=AABB, **DenseGridField.scale_capacity(base, 2.0))
+    ratio = b.num_parameters() / a.num_parameters()
+    assert 1.7 < ratio < 2.3
+
+
+def test_param_groups_cover_every_parameter_once():
+    f = small()
+    grouped = [p for g in f.param_groups() for p in g["params"]]
+    assert len(grouped) == len(list(f.parameters()))
+    assert {id(p) for p in grouped} == {id(p) for p in f.parameters()}

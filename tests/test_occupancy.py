@@ -1,0 +1,31 @@
+"""The empty-space grid."""
+
+import torch
+
+from moenerf.occupancy import OccupancyGrid
+
+AABB = torch.tensor([[-1.0, -1, -1], [1, 1, 1]])
+
+
+def ball(x):
+    return (x.norm(dim=-1) < 0.5).float() * 100.0
+
+
+def test_update_marks_the_ball_and_dilates_by_one_voxel():
+    grid = OccupancyGrid(AABB, 16)
+    frac = grid.update(ball, step=0.05)
+    ball_fraction = (4 / 3 * 3.14159 * 0.5**3) / 8
+    assert ball_fraction < frac < 4 * ball_fraction
+    inside = torch.tensor([[0.0, 0, 0], [0.4, 0, 0]])
+    just_outside = torch.tensor([[0.55, 0, 0]])  # within one voxel (0.125) of the surface
+    far = torch.tensor([[0.95, 0.95, 0.95]])
+    assert grid.query(inside).all() and grid.query(just_outside).all() and not grid.query(far).any()
+
+
+def test_points_outside_the_box_are_empty_and_state_round_trips():
+    grid = OccupancyGrid(AABB, 8)
+    assert not grid.query(torch.tensor([[1.5, 0, 0], [0, -1.01, 0]])).any()
+    grid.update(ball, step=0.05)
+    again = OccupancyGrid.from_state_dict(grid.state_dict())
+    pts = torch.rand(500, 3) * 2 - 1
+    assert torch.equal(grid.query(pts), again.query(pts))
