@@ -2,5 +2,6 @@
 loader and writer, and the scene simulator."""
 
 from moenerf.data.scene import Scene, Split
+from moenerf.data.blender import DatasetError, load_blender, write_blender
 
-__all__ = ["Scene", "Split"]
+__all__ = ["Scene", "Split", "DatasetError", "load_blender", "write_blender"]

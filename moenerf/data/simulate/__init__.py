@@ -1,0 +1,153 @@
+"""The scene simulator: YAML scene specs -> exact ray-cast ground truth in the Blender format.
+
+``simulate("diffuse", out_dir)`` renders a built-in scene; a path to a YAML
+file of the same schema (see ``spec``) or a mapping works too.  Built-in
+scenes are ``conf/scene/<name>.yaml`` in the repository (the parent folder of
+the ``moenerf`` package), plus any folder named by the environment variable
+``MOENERF_SCENE_DIR`` (searched first).  Output is written through
+``moenerf.data.blender.write_blender`` with ``aabb``, ``near`` and ``far``
+metadata, so loading it exercises the same loader as a real dataset.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from moenerf.data.blender import write_blender
+from moenerf.data.simulate.cameras import focal_length, split_poses
+from moenerf.data.simulate.render import compile_scene, near_far, render_view
+from moenerf.data.simulate.spec import SceneSpec, SpecError, parse_spec
+
+__all__ = ["simulate", "load_spec", "builtin_scenes", "scene_dirs", "SceneSpec", "SpecError"]
+
+SPLITS = ("train", "val", "test")
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+SCENE_DIR_ENV = "MOENERF_SCENE_DIR"
+
+
+def scene_dirs() -> list[Path]:
+    """Folders searched for scene YAML files, in order."""
+    dirs = []
+    if os.environ.get(SCENE_DIR_ENV):
+        dirs.append(Path(os.environ[SCENE_DIR_ENV]))
+    dirs.append(Path(__file__).resolve().parents[3] / "conf" / "scene")
+    return dirs
+
+
+def builtin_scenes() -> dict[str, Path]:
+    """Name -> YAML path of every simulated scene found in :func:`scene_dirs` (first wins)."""
+    found: dict[str, Path] = {}
+    for folder in scene_dirs():
+        if not folder.is_dir():
+            continue
+        for path in sorted(folder.glob("*.yaml")):
+            try:
+                with open(path, encoding="utf-8") as f:
+                    doc = yaml.load(f, Loader=_YAML_LOADER)
+            except (OSError, yaml.YAMLError):
+                continue
+            if isinstance(doc, dict) and doc.get("kind") == "simulated" and "simulator" in doc:
+                found.setdefault(str(doc.get("name", path.stem)), path)
+    return found
+
+
+def _read_yaml(path: Path) -> SceneSpec:
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = yaml.load(f, Loader=_YAML_LOADER)
+    except OSError as e:
+        raise SpecError(f"{path}: cannot read scene file: {e.strerror}") from None
+    except yaml.YAMLError as e:
+        raise SpecError(f"{path}: invalid YAML: {' '.join(str(e).split())}") from None
+    if not isinstance(doc, Mapping):
+        raise SpecError(f"{path}: expected a YAML mapping with a 'simulator' key")
+    try:
+        return parse_spec(doc, default_name=path.stem)
+    except SpecError as e:
+        raise SpecError(f"{path}: {e}") from None
+
+
+def load_spec(source: SceneSpec | Mapping | str | os.PathLike) -> SceneSpec:
+    """A validated spec from a spec, a mapping, a built-in scene name or a YAML path."""
+    if isinstance(source, SceneSpec):
+        return source
+    if isinstance(source, Mapping):
+        return parse_spec(source)
+    path = Path(source)
+    if path.suffix.lower() in (".yaml", ".yml") or path.is_file():
+        return _read_yaml(path)
+    scenes = builtin_scenes()
+    if str(source) in scenes:
+        return _read_yaml(scenes[str(source)])
+    raise SpecError(
+        f"unknown scene {str(source)!r}: not a YAML file and not a built-in scene "
+        f"(built-in: {', '.join(sorted(scenes)) or 'none found'}; searched {', '.join(map(str, scene_dirs()))})"
+    )
+
+
+def simulate(
+    spec_or_name_or_path: SceneSpec | Mapping | str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    num_train: int | None = None,
+    num_val: int | None = None,
+    num_test: int | None = None,
+    resolution: int | tuple[int, int] | None = None,
+    supersample: int | None = None,
+    progress: bool = False,
+) -> Path:
+    """Render a scene's train/val/test views into a Blender-format folder; returns ``out_dir``.
+
+    Overrides replace the spec's camera counts, resolution (``N`` or ``(W, H)``)
+    and supersampling.  Deterministic: the same spec gives the same bytes.
+    """
+    spec = load_spec(spec_or_name_or_path)
+    rig = spec.cameras
+    overrides = {"train": num_train, "val": num_val, "test": num_test}
+    for split, value in overrides.items():
+        if value is not None:
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"num_{split} must be a non-negative integer, got {value!r}")
+            rig = replace(rig, **{split: value})
+    if resolution is not None:
+        width, height = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
+        if width < 1 or height < 1:
+            raise ValueError(f"resolution must be positive, got {resolution!r}")
+        rig = replace(rig, width=int(width), height=int(height))
+    samples = spec.supersample if supersample is None else int(supersample)
+    if samples < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample!r}")
+
+    scene = compile_scene(spec)
+    focal = focal_length(rig)
+    poses = {split: split_poses(rig, split) for split in SPLITS}
+    splits = {}
+    views = [(split, pose) for split in SPLITS for pose in poses[split]]
+    iterator = views
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(views, desc=f"simulate {spec.name}", unit="view")
+    images: dict[str, list[np.ndarray]] = {split: [] for split in SPLITS}
+    for split, pose in iterator:
+        images[split].append(render_view(scene, pose, rig.width, rig.height, focal, samples))
+    for split in SPLITS:
+        stack = np.stack(images[split]) if images[split] else np.zeros((0, rig.height, rig.width, 4), np.float32)
+        splits[split] = {"images_rgba": stack, "c2w": poses[split]}
+    all_positions = np.concatenate([poses[s][:, :3, 3] for s in SPLITS if len(poses[s])] or [np.zeros((1, 3))])
+    near, far = near_far(scene.aabb, all_positions)
+    meta = {
+        "simulator": {
+            "name": spec.name,
+            "spec": spec.raw,
+            "used": {"train": rig.train, "val": rig.val, "test": rig.test, "width": rig.width,
+                     "height": rig.height, "supersample": samples},
+        }
+    }
+    return write_blender(out_dir, splits, rig.camera_angle_x, aabb=scene.aabb, near=near, far=far, extra_meta=meta)
