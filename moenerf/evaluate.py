@@ -32,6 +32,8 @@ from moenerf.render import RenderSettings, render_image
 from moenerf.train import render_settings_for
 
 RESULTS_NAME = "results.json"
+SSIM_MIN_SIZE = 11  # the gaussian window
+LPIPS_MIN_SIZE = 31  # AlexNet's second pooling
 
 
 @dataclass
@@ -93,6 +95,8 @@ def evaluate_field(
         render_dir.mkdir(parents=True, exist_ok=True)
 
     lpips_model, lpips_reason = load_lpips(cfg.lpips_weights)
+    if min(split.height, split.width) < LPIPS_MIN_SIZE:
+        lpips_model, lpips_reason = None, f"images of {split.height}x{split.width} are smaller than LPIPS-alex needs ({LPIPS_MIN_SIZE}x{LPIPS_MIN_SIZE})"
     occupancy = build_eval_occupancy(field, settings, cfg.occupancy_resolution)
     origins_all, dirs_all = split.rays()
     per_image: list[dict[str, Any]] = []
@@ -113,8 +117,8 @@ def evaluate_field(
         row = {
             "name": split.names[i],
             "psnr": psnr(pred, gt),
-            "ssim": ssim(pred, gt),
-            "lpips": lpips_or_none(pred, gt, lpips_model),
+            "ssim": ssim(pred, gt) if min(H, W) >= SSIM_MIN_SIZE else None,
+            "lpips": lpips_or_none(pred, gt, lpips_model) if min(H, W) >= LPIPS_MIN_SIZE else None,
             "samples_per_ray": out["num_samples"] / (H * W),
             "prediction_sha256": _sha256((pred * 255).round().astype(np.uint8)),
         }
@@ -138,6 +142,7 @@ def evaluate_field(
             "ssim": _stats([r["ssim"] for r in per_image]),
             "lpips": _stats([r["lpips"] for r in per_image]),
             "lpips_unavailable_reason": lpips_reason,
+            "ssim_unavailable_reason": None if min(H, W) >= SSIM_MIN_SIZE else f"images of {H}x{W} are smaller than the {SSIM_MIN_SIZE}x{SSIM_MIN_SIZE} SSIM window",
             "gflops_per_image": flops["total_flops"] / max(n_views, 1) / 1e9,
             "nonzero_parameters": nonzero["nonzero"],
             "total_parameters": nonzero["total"],

@@ -190,13 +190,13 @@ def train_field(
                 psnr = -10.0 * math.log10(max(float(mse.detach()), 1e-10))
                 record = {
                     "step": step,
-                    "loss": float(loss),
-                    "mse": float(mse),
+                    "loss": float(loss.detach()),
+                    "mse": float(mse.detach()),
                     "psnr": psnr,
                     "rays_per_s": window_rays / max(now - window_t, 1e-9),
                     "samples_per_ray": len(out.samples) / cfg.batch_rays,
                     "seconds": prior_seconds + now - t_begin,
-                    **{f"loss/{k}": float(v) for k, v in losses.items()},
+                    **{f"loss/{k}": float(v.detach()) for k, v in losses.items()},
                     **{f"stat/{k}": v for k, v in stats.items()},
                 }
                 if occupancy is not None:
