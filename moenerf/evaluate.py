@@ -50,7 +50,7 @@ class EvalConfig:
     write_renders: bool = True
     step_ratio: float = 0.5
     skip_threshold: float = 1e-4
-    occupancy_resolution: int = 96
+    occupancy_resolution: int = 64
     lpips_weights: str | None = None
     extra_images_views: int = 1
 

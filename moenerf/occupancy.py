@@ -17,6 +17,7 @@ class OccupancyGrid:
         self.aabb = aabb.detach().clone().float()
         self.resolution = int(resolution)
         self.occupied = torch.ones((resolution,) * 3, dtype=torch.bool, device=aabb.device)
+        self.carved: Tensor | None = None  # space carved from training-view alpha, if any
 
     def query(self, x: Tensor) -> Tensor:
         """[P, 3] world points -> [P] bool (nearest voxel; points outside the box are empty)."""
@@ -44,13 +45,47 @@ class OccupancyGrid:
         alpha = F.max_pool3d(alpha, kernel_size=s, stride=s)  # per voxel
         alpha = F.max_pool3d(alpha, kernel_size=3, stride=1, padding=1)  # dilate
         self.occupied = alpha[0, 0] > threshold
+        if self.carved is not None:
+            self.occupied &= self.carved
+        return float(self.occupied.float().mean())
+
+    @torch.no_grad()
+    def carve(self, c2w: Tensor, alphas: Tensor, focal: float, threshold: float = 0.02) -> float:
+        """Space carving from the training views' alpha: a voxel whose centre projects onto a
+        background pixel (alpha <= threshold after a 3x3 max filter) of any view it falls in is
+        empty.  Run once before training; later :meth:`update` calls keep carved voxels empty.
+        c2w: [N, 4, 4] OpenGL camera-to-world; alphas: [N, H, W].  Returns the occupied fraction."""
+        n, h, w = alphas.shape
+        cover = F.max_pool2d(alphas[:, None].float(), kernel_size=3, stride=1, padding=1)[:, 0] > threshold
+        r = self.resolution
+        lin = (torch.arange(r, dtype=torch.float32) + 0.5) / r
+        lo, hi = self.aabb[0].cpu(), self.aabb[1].cpu()
+        centres = lo + torch.stack(torch.meshgrid(lin, lin, lin, indexing="ij"), dim=-1).reshape(-1, 3) * (hi - lo)
+        keep = torch.ones(centres.shape[0], dtype=torch.bool)
+        w2c = torch.linalg.inv(c2w.double()).float()
+        flat_cover = cover.reshape(n, -1)
+        for i in range(n):  # one view at a time: memory stays O(voxels)
+            cam = centres @ w2c[i, :3, :3].T + w2c[i, :3, 3]
+            z = -cam[:, 2]  # OpenGL: the camera looks down -z
+            inv_z = 1.0 / z.clamp(min=1e-6)
+            u = focal * cam[:, 0] * inv_z + 0.5 * w
+            v = -focal * cam[:, 1] * inv_z + 0.5 * h
+            inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            pix = v.long().clamp(0, h - 1) * w + u.long().clamp(0, w - 1)
+            keep &= ~(inside & ~flat_cover[i][pix])
+        carved = keep.reshape(1, 1, r, r, r).float()
+        carved = F.max_pool3d(carved, kernel_size=3, stride=1, padding=1)[0, 0] > 0  # dilate: stay conservative
+        self.carved = carved.to(self.occupied.device)
+        self.occupied = self.occupied & self.carved
         return float(self.occupied.float().mean())
 
     def state_dict(self) -> dict:
-        return {"aabb": self.aabb.cpu(), "resolution": self.resolution, "occupied": self.occupied.cpu()}
+        return {"aabb": self.aabb.cpu(), "resolution": self.resolution, "occupied": self.occupied.cpu(),
+                "carved": None if self.carved is None else self.carved.cpu()}
 
     @classmethod
     def from_state_dict(cls, state: dict) -> "OccupancyGrid":
         grid = cls(state["aabb"], state["resolution"])
         grid.occupied = state["occupied"].clone()
+        grid.carved = None if state.get("carved") is None else state["carved"].clone()
         return grid

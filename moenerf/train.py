@@ -44,10 +44,12 @@ class TrainConfig:
     lr_decay: float = 0.1
     step_ratio: float = 0.5
     skip_threshold: float = 1e-4
-    occupancy_resolution: int = 96
+    occupancy_resolution: int = 64
     occupancy_every: int = 500
     occupancy_start: int = 500
     jitter: bool = True
+    carve: bool = True
+    carve_threshold: float = 0.02
     opacity_entropy_weight: float = 1e-3
     checkpoint_every: int = 1000
     log_every: int = 50
@@ -144,6 +146,11 @@ def train_field(
         generator.set_state(state["rng"])
         if state["occupancy"] is not None:
             occupancy = OccupancyGrid.from_state_dict(state["occupancy"])
+    if occupancy is None and cfg.carve and cfg.occupancy_resolution > 0:
+        split = scene.split("train")
+        if bool((split.alphas <= cfg.carve_threshold).any()):
+            occupancy = OccupancyGrid(field.aabb, cfg.occupancy_resolution)
+            occupancy.carve(split.c2w, split.alphas, split.focal, cfg.carve_threshold)
     field.train()
 
     origins, dirs, target = training_rays(scene, field.aabb, device)

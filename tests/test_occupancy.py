@@ -29,3 +29,18 @@ def test_points_outside_the_box_are_empty_and_state_round_trips():
     again = OccupancyGrid.from_state_dict(grid.state_dict())
     pts = torch.rand(500, 3) * 2 - 1
     assert torch.equal(grid.query(pts), again.query(pts))
+
+
+def test_carving_empties_what_any_view_sees_as_background():
+    from scenes import make_scene
+
+    scene = make_scene(n_train=8, n_test=1, size=24)  # a ball of radius 0.6 at the origin
+    split = scene.split("train")
+    grid = OccupancyGrid(scene.aabb, 24)
+    frac = grid.carve(split.c2w, split.alphas, split.focal)
+    assert frac < 0.6
+    assert grid.query(torch.tensor([[0.0, 0, 0], [0.5, 0, 0], [0, 0.5, 0]])).all()  # inside the ball
+    assert not grid.query(torch.tensor([[0.95, 0.95, 0.95], [-0.95, 0.9, 0.9]])).any()
+    # a density refresh cannot bring carved space back
+    grid.update(lambda x: torch.full_like(x[:, 0], 100.0), step=0.05)
+    assert not grid.query(torch.tensor([[0.95, 0.95, 0.95]])).any()
