@@ -117,10 +117,12 @@ def cmd_fit(args) -> int:
                   **what, "train": config_dict(train_cfg), "eval": vars(eval_cfg)}
     (out / RUN_CONFIG).write_text(json.dumps(run_config, indent=2))
     result = train_field(field, scene, train_cfg, out_dir=out)
-    save_checkpoint(out / FIELD_CHECKPOINT, result.field, train_step=result.final_step)
+    occupancy = result.occupancy.state_dict() if result.occupancy is not None else None
+    save_checkpoint(out / FIELD_CHECKPOINT, result.field, train_step=result.final_step, occupancy=occupancy)
     training = {"start_step": result.start_step, "steps_run": result.steps_run, "final_step": result.final_step,
                 "train_seconds": result.total_seconds, "history": result.history}
-    results = evaluate_field(result.field, scene, eval_cfg, out, extra={"config": run_config, "training": training})
+    results = evaluate_field(result.field, scene, eval_cfg, out, extra={"config": run_config, "training": training},
+                             occupancy=occupancy)
     print(format_table([summary_row(results, args.moe and "moe" or args.expert)]))
     print(f"renders: {out / 'renders'}   results: {out / 'results.json'}")
     return 0
@@ -143,7 +145,8 @@ def cmd_evaluate(args) -> int:
     if args.lpips_weights:
         eval_cfg.lpips_weights = args.lpips_weights
     previous = json.loads((run / "results.json").read_text()) if (run / "results.json").is_file() else {}
-    results = evaluate_field(field, scene, eval_cfg, run, extra={"config": run_config, "training": previous.get("training")})
+    results = evaluate_field(field, scene, eval_cfg, run, extra={"config": run_config, "training": previous.get("training")},
+                             occupancy=extra.get("occupancy"))
     print(format_table([summary_row(results, field.family)]))
     return 0
 

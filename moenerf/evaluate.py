@@ -80,9 +80,12 @@ def evaluate_field(
     cfg: EvalConfig | None = None,
     out_dir: str | Path | None = None,
     extra: dict[str, Any] | None = None,
+    occupancy: OccupancyGrid | dict | None = None,
 ) -> dict[str, Any]:
     """Evaluate and (with ``out_dir``) write ``results.json`` and ``renders/``.  ``extra`` is
-    merged into the file (config, training info, budget statements)."""
+    merged into the file (config, training info, budget statements).  ``occupancy``: the
+    empty-space grid the field was trained with (``TrainResult.occupancy`` or its state dict);
+    without it one is built from ``field.skip_density``."""
     cfg = cfg or EvalConfig()
     field.eval()
     split = scene.split(cfg.split)
@@ -97,7 +100,10 @@ def evaluate_field(
     lpips_model, lpips_reason = load_lpips(cfg.lpips_weights)
     if min(split.height, split.width) < LPIPS_MIN_SIZE:
         lpips_model, lpips_reason = None, f"images of {split.height}x{split.width} are smaller than LPIPS-alex needs ({LPIPS_MIN_SIZE}x{LPIPS_MIN_SIZE})"
-    occupancy = build_eval_occupancy(field, settings, cfg.occupancy_resolution)
+    if isinstance(occupancy, dict):
+        occupancy = OccupancyGrid.from_state_dict(occupancy)
+    if occupancy is None:
+        occupancy = build_eval_occupancy(field, settings, cfg.occupancy_resolution)
     origins_all, dirs_all = split.rays()
     per_image: list[dict[str, Any]] = []
     meter = FlopMeter()

@@ -39,14 +39,14 @@ class TrainConfig:
     binary entropy of each ray's opacity (DVGO's ``weight_entropy_last``), which drives the
     density of empty space towards zero so the occupancy grid can skip it."""
 
-    steps: int = 3000
-    batch_rays: int = 4096
+    steps: int = 2000
+    batch_rays: int = 1024
     lr_decay: float = 0.1
     step_ratio: float = 0.5
     skip_threshold: float = 1e-4
     occupancy_resolution: int = 64
-    occupancy_every: int = 500
-    occupancy_start: int = 500
+    occupancy_every: int = 200
+    occupancy_start: int = 200
     jitter: bool = True
     carve: bool = True
     carve_threshold: float = 0.02
@@ -67,6 +67,9 @@ class TrainResult:
     seconds: float  # training wall time of this call
     total_seconds: float  # including the time recorded in a resumed checkpoint
     history: list[dict[str, float]] = dc_field(default_factory=list)
+    # the empty-space grid the field was trained with: it travels with the field (as TensoRF's
+    # alpha mask does), because space it marks empty was never trained and may hold fog
+    occupancy: OccupancyGrid | None = None
 
 
 def render_settings_for(field: Field, scene: Scene, step_ratio: float, skip_threshold: float) -> RenderSettings:
@@ -224,7 +227,7 @@ def train_field(
     if ckpt_path is not None:
         save_training_state(ckpt_path, field, optimizer, step, prior_seconds + seconds, occupancy, history, generator)
     field.eval()
-    return TrainResult(field, start_step, step - start_step, step, seconds, prior_seconds + seconds, history)
+    return TrainResult(field, start_step, step - start_step, step, seconds, prior_seconds + seconds, history, occupancy)
 
 
 def config_dict(cfg: TrainConfig) -> dict[str, Any]:

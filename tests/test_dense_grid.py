@@ -93,7 +93,7 @@ def test_checkpoint_round_trip_is_bit_identical(tmp_path):
 
 
 def test_scale_capacity_doubles_the_parameters():
-    base = {"num_voxels": 20**3}
+    base = {"num_voxels": 20**3, "upsample_steps": []}
     a = build_field("dense", aabb=AABB, **base)
     b = build_field("dense", aabb=AABB, **DenseGridField.scale_capacity(base, 2.0))
     ratio = b.num_parameters() / a.num_parameters()

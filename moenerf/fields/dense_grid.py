@@ -18,6 +18,9 @@ What we take of DVGO's recipe, and what we leave:
   and double their voxel count at each listed step (DVGO's ``pg_scale``).  As sigma
   is physical, no shift change is needed when the grid is resampled;
 * per-group learning rates: grids 0.1, MLP 1e-3 (DVGO's fine stage);
+* defaults sized for 100x100 views on 2 CPU cores: 80^3 voxels (about one voxel per pixel
+  footprint at the built-in cameras' distance), a 64-wide colour MLP (DVGO: 128), grids
+  growing 40^3 -> 80^3 over the first 1000 steps;
 * optional total variation on the density grid (off by default, as DVGO's
   fine stage on synthetic scenes);
 * left out: the coarse geometry stage and its bbox search (our scenes carry their
@@ -52,13 +55,13 @@ class DenseGridField(Field):
     def __init__(
         self,
         aabb: list | Tensor,
-        num_voxels: int = 100**3,
+        num_voxels: int = 80**3,
         feature_channels: int = 12,
-        mlp_hidden: int = 128,
+        mlp_hidden: int = 64,
         mlp_layers: int = 2,
         view_freqs: int = 4,
         alpha_init: float = 1e-2,
-        upsample_steps: list[int] | tuple[int, ...] = (),
+        upsample_steps: list[int] | tuple[int, ...] = (250, 500, 1000),
         current_num_voxels: int | None = None,
         lr_grid: float = 0.1,
         lr_mlp: float = 1e-3,
@@ -159,6 +162,6 @@ class DenseGridField(Field):
     def scale_capacity(cls, kwargs: dict[str, Any], factor: float) -> dict[str, Any]:
         """The voxel budget (hence the grid parameters, which dominate) scales by ``factor``."""
         out = dict(kwargs)
-        out["num_voxels"] = int(round(kwargs.get("num_voxels", 100**3) * factor))
+        out["num_voxels"] = int(round(kwargs.get("num_voxels", 80**3) * factor))
         out.pop("current_num_voxels", None)
         return out
