@@ -1,0 +1,213 @@
+"""Load test of the submit path: concurrent clients POST /jobs on loopback.
+
+Starts the API in its own process (uvicorn, SQLite job store and embedded SQLite broker in a
+temporary folder, no worker: jobs are stored and published, not run) unless ``--url`` points
+at a running one, then runs ``--clients`` concurrent clients from this process until
+``--requests`` submissions are done or ``--time-limit`` seconds have passed.  Each
+submission carries its own Idempotency-Key; ``--retry-share`` of them are sent a second time
+with the same key (a client retrying), which must return the same job.
+
+Prints p50/p99 submit latency (first submissions and retries separately), throughput,
+whether each submission created exactly one job, and the API's resident memory (VmRSS and
+its peak VmHWM from /proc).
+
+    python bench/load_test.py                       # 50 clients, 300 submissions, real Hydra planner
+    python bench/load_test.py --planner fake        # the service alone, no Hydra composition
+    python bench/load_test.py --distinct 300        # every submission a new config (cold composes)
+    python bench/load_test.py --redis redis://127.0.0.1:6379/15 --database-url postgresql+psycopg://...
+
+``--distinct`` configs are cycled through (``seed=i``): the API memoises composed configs,
+so a config it has seen costs a lookup, a new one a Hydra composition (~1 s on 2 busy cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import random
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TOKEN = "bench-token-0123456789abcdef"
+
+
+def percentile(values: list[float], q: float) -> float:
+    if not values:
+        return float("nan")
+    ordered = sorted(values)
+    k = max(0, min(len(ordered) - 1, int(round(q / 100.0 * (len(ordered) - 1)))))
+    return ordered[k]
+
+
+def proc_memory(pid: int) -> dict[str, float]:
+    """VmRSS / VmHWM of a process in MiB (Linux /proc)."""
+    out = {}
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(("VmRSS:", "VmHWM:")):
+                key, value = line.split(":", 1)
+                out[key] = int(value.split()[0]) / 1024.0
+    except OSError:
+        pass
+    return out
+
+
+def start_server(args, tmp: Path):
+    from service.testing import Proc, free_port, service_env, start_api
+
+    port = free_port()
+    env = {
+        "MOENERF_STATE_DIR": str(tmp / "state"),
+        "MOENERF_API_TOKENS": f"bench:{TOKEN}",
+        "MOENERF_EMBEDDED_WORKER": "false",
+        "MOENERF_TRACKING_ENABLED": "false",
+    }
+    if args.redis:
+        env["MOENERF_BROKER_URL"] = args.redis
+        env["MOENERF_RESULT_BACKEND"] = args.redis
+    if args.database_url:
+        env["MOENERF_DATABASE_URL"] = args.database_url
+    factory = "service.testing:fake_app" if args.planner == "fake" else None
+    proc: Proc = start_api(service_env(env), port, tmp, factory=factory)
+    return proc, f"http://127.0.0.1:{port}"
+
+
+async def run_clients(args, base: str) -> dict:
+    import httpx
+
+    headers = {"Authorization": f"Bearer {args.token}"}
+    first: list[float] = []
+    retried: list[float] = []
+    errors: dict[str, int] = {}
+    by_key: dict[str, str] = {}
+    mismatched = 0
+    issued = 0
+    transport_retries = 0
+    deadline = time.monotonic() + args.time_limit
+    rng = random.Random(0)
+    limits = httpx.Limits(max_connections=args.clients, max_keepalive_connections=args.clients)
+
+    async def one(client: httpx.AsyncClient, key: str, body: dict) -> tuple[float, str | None]:
+        nonlocal transport_retries
+        t0 = time.perf_counter()
+        for attempt in range(3):
+            try:
+                r = await client.post(f"{base}/jobs", json=body, headers={**headers, "Idempotency-Key": key})
+                break
+            except httpx.TransportError as exc:
+                # a keep-alive connection the server closed as we sent: safe to resend, the
+                # Idempotency-Key makes it the same submission
+                if attempt == 2:
+                    errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
+                    return time.perf_counter() - t0, None
+                transport_retries += 1
+        dt = time.perf_counter() - t0
+        if r.status_code != 202:
+            errors[str(r.status_code)] = errors.get(str(r.status_code), 0) + 1
+            return dt, None
+        return dt, r.json()["id"]
+
+    async def client_loop(client: httpx.AsyncClient) -> None:
+        nonlocal issued, mismatched
+        while time.monotonic() < deadline:
+            if issued >= args.requests:
+                return
+            index = issued
+            issued += 1
+            key = f"bench-{uuid.uuid4().hex}"
+            body = {"overrides": list(args.overrides) + [f"seed={index % args.distinct}"], "name": f"bench-{index}"}
+            dt, job_id = await one(client, key, body)
+            if job_id is None:
+                continue
+            first.append(dt)
+            by_key[key] = job_id
+            if rng.random() < args.retry_share:
+                dt2, again = await one(client, key, body)
+                if again is not None:
+                    retried.append(dt2)
+                    mismatched += again != job_id
+
+    t0 = time.perf_counter()
+    async with httpx.AsyncClient(timeout=args.time_limit + 60, limits=limits) as client:
+        await asyncio.gather(*(client_loop(client) for _ in range(args.clients)))
+        wall = time.perf_counter() - t0
+        # every accepted submission is one job: list them all back
+        listed: list[str] = []
+        offset = 0
+        while True:
+            r = await client.get(f"{base}/jobs", params={"limit": 200, "offset": offset}, headers=headers)
+            page = r.json()
+            listed += [j["id"] for j in page["items"]]
+            offset += 200
+            if offset >= page["total"]:
+                break
+    return {"first": first, "retried": retried, "errors": errors, "by_key": by_key, "mismatched": mismatched,
+            "listed": listed, "wall": wall, "transport_retries": transport_retries}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--clients", type=int, default=50)
+    p.add_argument("--requests", type=int, default=300, help="first submissions in all (retries come on top)")
+    p.add_argument("--time-limit", type=float, default=240.0, help="stop issuing new submissions after this (s)")
+    p.add_argument("--distinct", type=int, default=10, help="distinct configs cycled through (seed=i)")
+    p.add_argument("--retry-share", type=float, default=0.2, help="share of submissions retried with the same key")
+    p.add_argument("--planner", choices=["real", "fake"], default="real")
+    p.add_argument("--overrides", nargs="*", default=None, help="base overrides (default: experiment=tiny, or none for fake)")
+    p.add_argument("--url", help="a running API instead of starting one (needs --token)")
+    p.add_argument("--token", default=TOKEN)
+    p.add_argument("--redis", help="broker+results URL for the started API (default: embedded SQLite broker)")
+    p.add_argument("--database-url", help="job store of the started API (default: SQLite)")
+    args = p.parse_args()
+    if args.overrides is None:
+        args.overrides = ["experiment=tiny"] if args.planner == "real" else []
+
+    tmp = Path(tempfile.mkdtemp(prefix="moenerf-load-"))
+    proc = None
+    try:
+        if args.url:
+            base, pid = args.url.rstrip("/"), None
+        else:
+            proc, base = start_server(args, tmp)
+            pid = proc.pid
+        before = proc_memory(pid) if pid else {}
+        res = asyncio.run(run_clients(args, base))
+        after = proc_memory(pid) if pid else {}
+    finally:
+        if proc is not None:
+            proc.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    first, retried = res["first"], res["retried"]
+    ids = list(res["by_key"].values())
+    unique_ids = set(ids)
+    exactly_one = (len(unique_ids) == len(ids) and res["mismatched"] == 0
+                   and (args.url is not None or sorted(res["listed"]) == sorted(unique_ids)))
+    print(f"load test: {args.clients} concurrent clients, planner={args.planner}, {args.distinct} distinct configs, "
+          f"broker={'redis' if args.redis else 'embedded sqlite'}, store={'postgresql' if args.database_url else 'sqlite'}")
+    print(f"  submissions accepted : {len(first)} in {res['wall']:.1f} s ({len(first) / res['wall']:.1f}/s), "
+          f"errors: {res['errors'] or 'none'}; resent after a dropped connection: {res['transport_retries']}")
+    print(f"  submit latency       : p50 {percentile(first, 50) * 1000:.0f} ms, p99 {percentile(first, 99) * 1000:.0f} ms, "
+          f"max {max(first, default=float('nan')) * 1000:.0f} ms, mean {statistics.fmean(first) * 1000 if first else float('nan'):.0f} ms")
+    if retried:
+        print(f"  retry (same key)     : {len(retried)} retries, p50 {percentile(retried, 50) * 1000:.0f} ms, "
+              f"p99 {percentile(retried, 99) * 1000:.0f} ms, returned a different job: {res['mismatched']}")
+    listed = len(res["listed"])
+    print(f"  jobs in the store    : {listed} for {len(ids)} idempotency keys; duplicates: {len(ids) - len(unique_ids)}"
+          f" -> each submission created exactly one job: {'yes' if exactly_one else 'NO'}")
+    if after:
+        print(f"  API resident memory  : {after.get('VmRSS', float('nan')):.0f} MiB after the load "
+              f"(peak {after.get('VmHWM', float('nan')):.0f} MiB; {before.get('VmRSS', float('nan')):.0f} MiB before)")
+    return 0 if exactly_one and not res["errors"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

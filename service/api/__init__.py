@@ -1,0 +1,1 @@
+"""HTTP routes (jobs.py) and their bodies (schemas.py)."""
