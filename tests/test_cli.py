@@ -82,3 +82,24 @@ def test_evaluate_needs_a_run_folder(tmp_path, capsys):
 def test_module_entry_point_runs():
     out = subprocess.run([sys.executable, "-m", "moenerf", "--help"], capture_output=True, text=True, check=True)
     assert "simulate" in out.stdout and "fit" in out.stdout and "evaluate" in out.stdout
+
+
+@pytest.mark.slow
+def test_fit_a_mixture_of_pretrained_experts(tiny_scene, tmp_path):
+    runs = []
+    for i, voxels in enumerate((2048, 4096)):
+        run = tmp_path / f"e{i}"
+        args = ["fit", str(tiny_scene), "--out", str(run), "--steps", "10", "--batch-rays", "64",
+                "--set", f"num_voxels={voxels}", "--set", "mlp_hidden=8", "--set", "upsample_steps=[]", "--no-progress"]
+        assert main(args) == 0
+        runs.append(str(run))
+    moe_run = tmp_path / "moe"
+    args = ["fit", str(tiny_scene), "--moe", ",".join(runs), "--top-k", "1", "--out", str(moe_run),
+            "--steps", "5", "--batch-rays", "64", "--no-progress",
+            "--moe-set", 'gate={"resolution": 8}']
+    assert main(args) == 0
+    results = json.loads((moe_run / "results.json").read_text())
+    assert results["field"]["family"] == "moe"
+    assert results["config"]["moe"]["top_k"] == 1 and results["config"]["experts"] == runs
+    # re-evaluation rebuilds the whole mixture from its own checkpoint
+    assert main(["evaluate", str(moe_run), "--no-progress"]) == 0

@@ -29,6 +29,7 @@ def test_rays_that_miss_the_box_are_dropped():
     assert 0 < o.shape[0] < total and o.shape == d.shape and rgb.shape[0] == o.shape[0]
 
 
+@pytest.mark.slow
 def test_training_reduces_the_loss():
     result = train_field(field(), SCENE, cfg(steps=80))
     first, last = result.history[0], result.history[-1]
@@ -43,6 +44,7 @@ def test_same_seed_same_result():
     assert [h["loss"] for h in a.history] == [h["loss"] for h in b.history]
 
 
+@pytest.mark.slow
 def test_resume_continues_from_the_last_checkpoint(tmp_path):
     class Killed(Exception):
         pass
@@ -79,6 +81,7 @@ def test_reported_losses_are_added_and_logged():
     assert rec["stat/points"] > 0
 
 
+@pytest.mark.slow
 def test_upsampling_schedule_rebuilds_the_optimizer_and_keeps_training():
     f = build_field("dense", aabb=SCENE.aabb.tolist(), num_voxels=24**3, upsample_steps=[20])
     result = train_field(f, SCENE, cfg(steps=40))
@@ -86,7 +89,9 @@ def test_upsampling_schedule_rebuilds_the_optimizer_and_keeps_training():
     assert result.history[-1]["mse"] < result.history[0]["mse"]
 
 
+@pytest.mark.slow
 def test_training_with_an_occupancy_grid_refresh():
     result = train_field(field(), SCENE, cfg(steps=60, occupancy_every=20, occupancy_start=20))
-    assert 0 < result.history[-1]["occupied_fraction"] <= 1
+    assert 0 < result.history[-1]["occupied_fraction"] < 0.8  # carved from the views' alpha
+    assert result.occupancy is not None and result.occupancy.carved is not None
     assert result.history[-1]["mse"] < result.history[0]["mse"]
