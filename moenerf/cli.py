@@ -83,14 +83,16 @@ def _build_moe(args, scene):
     runs = [r for r in args.moe.split(",") if r]
     if len(runs) < 2 and not args.allow_single:
         raise ValueError("--moe needs at least two expert runs, comma separated")
-    experts = []
+    loaded = []
     for run in runs:
-        path = Path(run) / FIELD_CHECKPOINT
-        field, _ = load_checkpoint(path)
-        experts.append(field)
-    experts.sort(key=lambda f: f.num_parameters())
+        field, extra = load_checkpoint(Path(run) / FIELD_CHECKPOINT)
+        loaded.append((field.num_parameters(), run, field, extra.get("occupancy")))
+    loaded.sort(key=lambda item: item[0])  # increasing resolution
     cfg = MoEConfig(top_k=args.top_k, ensemble=args.ensemble, lambda_aux=args.lambda_aux, **_parse_sets(args.moe_set))
-    return build_moe(experts, cfg), {"experts": runs, "moe": {k: v for k, v in vars(cfg).items()}}
+    # the experts' trained occupancy grids: their carved-away space was never optimised, so the
+    # density filter baked from an expert must not read it as matter
+    moe = build_moe([f for _, _, f, _ in loaded], cfg, occupancies=[o for *_, o in loaded])
+    return moe, {"experts": [r for _, r, _, _ in loaded], "moe": {k: v for k, v in vars(cfg).items()}}
 
 
 def cmd_fit(args) -> int:

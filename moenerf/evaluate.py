@@ -104,6 +104,8 @@ def evaluate_field(
         occupancy = OccupancyGrid.from_state_dict(occupancy)
     if occupancy is None:
         occupancy = build_eval_occupancy(field, settings, cfg.occupancy_resolution)
+    if hasattr(field, "reset_routing_stats"):  # a mixture: share of points per expert over the renders
+        field.reset_routing_stats()
     origins_all, dirs_all = split.rays()
     per_image: list[dict[str, Any]] = []
     meter = FlopMeter()
@@ -136,6 +138,7 @@ def evaluate_field(
 
     nonzero = count_nonzero(field)
     flops = meter.summary()
+    mixture = _mixture_report(field, origins_all[:n_views], dirs_all[:n_views], settings, occupancy, cfg.chunk)
     results: dict[str, Any] = {
         "moenerf_version": moenerf.__version__,
         "evaluated_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -168,6 +171,9 @@ def evaluate_field(
         "environment": {"torch": torch.__version__, "python": platform.python_version(), "threads": torch.get_num_threads(),
                         "device": str(device)},
     }
+    if mixture is not None:
+        results["moe"] = mixture
+        results["metrics"]["nonzero_parameters_reachable"] = mixture["pruning"]["nonzero_after"]
     if extra:
         results.update(extra)
     if out_dir is not None:
@@ -176,6 +182,21 @@ def evaluate_field(
         tmp.write_text(json.dumps(results, indent=2, default=_json_default))
         tmp.replace(out_dir / RESULTS_NAME)
     return results
+
+
+def _mixture_report(field, origins, dirs, settings, occupancy, chunk) -> dict[str, Any] | None:
+    """Routing statistics and ||w||_0 after pruning grid entries no routed test point reads
+    (on a copy: pruning is in place).  None for a field that is not a mixture."""
+    if not hasattr(field, "routing_stats"):
+        return None
+    import copy
+
+    from moenerf.moe import prune_unread
+
+    routing = field.routing_stats()
+    pruned = prune_unread(copy.deepcopy(field), (origins.reshape(-1, 3), dirs.reshape(-1, 3)), settings,
+                          occupancy=occupancy, chunk=chunk)
+    return {"routing": routing, "pruning": pruned}
 
 
 def _write_extra_images(field, origins, dirs, settings, occupancy, chunk, H, W, render_dir: Path, name: str) -> None:

@@ -190,8 +190,9 @@ def train_field(
                 losses["opacity_entropy"] = cfg.opacity_entropy_weight * entropy
             loss = mse + sum(losses.values()) if losses else mse
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            if loss.requires_grad:  # every sample of the batch may have been skipped: nothing to learn
+                loss.backward()
+                optimizer.step()
             step += 1
             window_rays += cfg.batch_rays
 

@@ -101,5 +101,8 @@ def test_fit_a_mixture_of_pretrained_experts(tiny_scene, tmp_path):
     results = json.loads((moe_run / "results.json").read_text())
     assert results["field"]["family"] == "moe"
     assert results["config"]["moe"]["top_k"] == 1 and results["config"]["experts"] == runs
+    assert results["moe"]["pruning"]["verified"] is True
+    assert results["metrics"]["nonzero_parameters_reachable"] <= results["metrics"]["nonzero_parameters"]
+    assert results["moe"]["routing"]
     # re-evaluation rebuilds the whole mixture from its own checkpoint
     assert main(["evaluate", str(moe_run), "--no-progress"]) == 0

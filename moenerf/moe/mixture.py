@@ -1,0 +1,445 @@
+"""The mixture of experts as a field (Sec. 3.1, Fig. 2), and the ensemble baseline.
+
+For points x: [N, 3] and directions d: [N, 3]:
+
+1. density filter (Sec. 3.2): points whose V_D alpha over one step is <= T get sigma = 0,
+   rgb = 0 and reach neither the gate nor any expert;
+2. gate (Sec. 3.3): probabilities G(x_f) over the M experts;
+3. router (Sec. 3.4): the top-k experts per point, each expert evaluated on its own points
+   only; outputs combined as sum_i G(x_f)_i E_i(x_f, d) (Eq. 9);
+4. while training, lambda * L_rw-aux (Sec. 3.5) is reported as the ``aux`` loss.
+
+The ensemble (``MoEConfig(ensemble=True)``, the paper's "Ens") is the limit case k = M,
+G_i = 1/M: no gate, no gate FLOPs, no aux loss; all experts are finetuned jointly.
+
+The mixture needs a step to turn V_D's density into an alpha (forward receives points, not
+intervals): ``filter_step``, in world units.  Whoever builds the mixture should pass the
+render step (``build_moe(experts, cfg, filter_step=settings.step_size)``) or call
+:meth:`MoEField.set_filter_step`; by default it is half a voxel of the finest expert, which is
+what the trainer and evaluator use with their default ``step_ratio=0.5``.
+
+The mixture wraps the expert objects it is given (no copy): finetuning changes them.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field as dc_field, fields
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from moenerf import cost
+from moenerf.fields.base import Field
+from moenerf.fields.encoding import DenseGrid
+from moenerf.moe.density_filter import DensityFilter, filter_spec
+from moenerf.moe.gate import auto_gate_resolution, build_gate, gate_spec
+from moenerf.moe.losses import NORMALIZERS, WEIGHT_SCHEMES, load_balance_loss, resolution_weights
+from moenerf.moe.router import COMBINE_MODES, Combiner, dispatch, top_k
+from moenerf.occupancy import OccupancyGrid
+from moenerf.render import alpha_from_density, step_from_voxels
+
+
+@dataclass
+class MoEConfig:
+    """How the mixture routes, mixes and is regularised (paper defaults; authors' choices as options).
+
+    top_k:        experts per point, 1..M (ignored by the ensemble, which uses all M)
+    ensemble:     the paper's "Ens": k = M, G_i = 1/M, no gate, no aux loss
+    lambda_aux:   lambda of Eq. 13
+    weights:      "paper" (Eq. 12, M^(i/(M-1))), "authors" ([1, 1.5, 2.23, 3, 35][:M]), "uniform" (Eq. 10)
+    normalizer:   "batch" (M/|B|^2, paper) | "k_batch" (M/(k|B|)^2, authors)
+    combine:      "density" (Eq. 9 on activated density and colour, paper) | "alpha" (authors)
+    renormalize:  divide the top-k probabilities by their sum (authors; applied for k > 1 only)
+    gate:         see :mod:`moenerf.moe.gate` (kind, grid, resolution, channels, hidden, layers, use_dirs, ...)
+    filter:       see :mod:`moenerf.moe.density_filter` (init, threshold, learned, resolution, ...)
+    expert_regularization: pass the experts' own regularisers (TV, L1) on to the trainer
+    """
+
+    top_k: int = 2
+    ensemble: bool = False
+    lambda_aux: float = 1e-3
+    weights: str = "paper"
+    normalizer: str = "batch"
+    combine: str = "density"
+    renormalize: bool = False
+    gate: dict = dc_field(default_factory=dict)
+    filter: dict = dc_field(default_factory=dict)
+    expert_regularization: bool = True
+
+    @classmethod
+    def from_any(cls, cfg: "MoEConfig | dict | None") -> "MoEConfig":
+        if cfg is None:
+            return cls()
+        if isinstance(cfg, cls):
+            return cls(**asdict(cfg))
+        if not isinstance(cfg, Mapping):
+            raise TypeError(f"MoE config must be a MoEConfig or a mapping, got {type(cfg).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(cfg) - known)
+        if unknown:
+            raise ValueError(f"unknown MoE option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        # None keeps the default (a config file's null); mappings become plain dicts (checkpoints)
+        return cls(**{k: (_plain(v) if isinstance(v, Mapping) else v) for k, v in cfg.items() if v is not None})
+
+    def validated(self, num_experts: int) -> "MoEConfig":
+        """A copy with the gate and filter specs completed; raises on any bad value."""
+        m = int(num_experts)
+        if m < 1:
+            raise ValueError("a mixture needs at least one expert")
+        if not self.ensemble and not 1 <= int(self.top_k) <= m:
+            raise ValueError(f"top_k must be between 1 and the number of experts ({m}), got {self.top_k}")
+        if self.weights not in WEIGHT_SCHEMES:
+            raise ValueError(f"unknown aux-loss weights {self.weights!r}; expected one of {', '.join(WEIGHT_SCHEMES)}")
+        if self.normalizer not in NORMALIZERS:
+            raise ValueError(f"unknown aux-loss normalizer {self.normalizer!r}; expected one of {', '.join(NORMALIZERS)}")
+        if self.combine not in COMBINE_MODES:
+            raise ValueError(f"unknown combine mode {self.combine!r}; expected one of {', '.join(COMBINE_MODES)}")
+        if not float(self.lambda_aux) >= 0:
+            raise ValueError(f"lambda_aux must be >= 0, got {self.lambda_aux}")
+        resolution_weights(m, self.weights)  # raises for the authors' list beyond 5 experts
+        out = MoEConfig.from_any(self)
+        out.top_k = m if self.ensemble else int(self.top_k)
+        out.lambda_aux = float(self.lambda_aux)
+        out.gate = gate_spec(self.gate)
+        out.filter = filter_spec(self.filter)
+        return out
+
+
+def _plain(value: Any) -> Any:
+    """Nested mappings / sequences (e.g. OmegaConf's) as plain dicts and lists."""
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, Sequence) and not isinstance(value, (str, bytes)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _class_path(obj: Any) -> str:
+    cls = type(obj)
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def _expert_spec(expert: Field) -> dict[str, Any]:
+    """An expert's checkpoint record without its state (the mixture's state_dict holds that)."""
+    return {"class": _class_path(expert), "family": expert.family, "kwargs": expert.init_kwargs()}
+
+
+def _expert_from_spec(spec: dict[str, Any]) -> Field:
+    module_name, _, cls_name = spec["class"].rpartition(".")
+    cls = getattr(importlib.import_module(module_name), cls_name)
+    expert = cls(**spec["kwargs"])
+    if "state_dict" in spec:  # a full field_record
+        expert.load_state_dict(spec["state_dict"])
+    return expert
+
+
+def _voxel_count(field: Field) -> int:
+    n = 1
+    for s in field.resolution()["voxel_grid"]:
+        n *= int(s)
+    return n
+
+
+class MoEField(Field):
+    """A sparse mixture of expert fields: itself a :class:`Field` (see the module docstring).
+
+    experts:     fields sorted by increasing resolution (Field objects, or their checkpoint records)
+    config:      :class:`MoEConfig` or a dict of its fields
+    filter_step: world-unit step for the filter's alpha (default: half a voxel of the finest expert)
+    restored:    skip initialising V_D and V_G from the experts (a state_dict follows: checkpoints)
+    occupancies: the experts' empty-space grids (``TrainResult.occupancy``, or their state dicts;
+                 None entries allowed), used once, to bake V_D: the source expert's density counts
+                 as 0 where its grid is empty.  Space carved away from an expert during its training
+                 was never optimised and still holds the initial density; without its grid, V_D
+                 keeps that fog (harmless under a carved occupancy grid, but it filters nothing)
+    """
+
+    family = "moe"
+
+    def __init__(
+        self,
+        experts: list[Field | dict[str, Any]],
+        config: MoEConfig | dict | None = None,
+        filter_step: float | None = None,
+        restored: bool = False,
+        occupancies: list | None = None,
+    ) -> None:
+        experts = [e if isinstance(e, Field) else _expert_from_spec(e) for e in experts]
+        if not experts:
+            raise ValueError("a mixture needs at least one expert")
+        boxes = torch.stack([e.aabb.detach().float().cpu() for e in experts])
+        super().__init__(torch.stack([boxes[:, 0].amin(0), boxes[:, 1].amax(0)]))
+        self.aabb = self.aabb.to(experts[0].aabb.device)
+        counts = [_voxel_count(e) for e in experts]
+        if any(b < a for a, b in zip(counts, counts[1:])):
+            raise ValueError(f"experts must be sorted by increasing resolution; their voxel counts are {counts}")
+        self.experts = nn.ModuleList(experts)
+        for i, e in enumerate(self.experts):
+            e.cost_name = f"expert{i}"
+        self.num_experts = len(experts)
+        cfg = MoEConfig.from_any(config)
+        if cfg.gate.get("resolution") is None:
+            cfg.gate["resolution"] = auto_gate_resolution(experts[0].resolution()["voxel_grid"])
+        self.config = cfg.validated(self.num_experts)
+        self.k = self.config.top_k
+        self.register_buffer("aux_weights", resolution_weights(self.num_experts, self.config.weights).float(), persistent=False)
+
+        self.gate = None if self.config.ensemble else build_gate(self.config.gate, self.num_experts)
+        fspec = self.config.filter
+        self.density_filter: DensityFilter | None = None
+        if fspec["init"] != "none":
+            source = self.experts[0] if fspec["init"] == "lowest" else self.experts[-1]
+            shape = fspec["resolution"] or list(source.resolution()["voxel_grid"])
+            self.density_filter = DensityFilter(shape, fspec["threshold"], fspec["learned"])
+        self.to(self.aabb.device)
+        if occupancies is not None and len(occupancies) != len(experts):
+            raise ValueError(f"occupancies: one entry per expert ({len(experts)}), got {len(occupancies)}")
+        if not restored:
+            self._initialise_from_experts(occupancies)
+
+        finest = self.experts[int(torch.tensor(counts).argmax())]
+        default_step = step_from_voxels(self.aabb.cpu(), finest.resolution()["voxel_grid"], 0.5)
+        self.filter_step = float(filter_step) if filter_step is not None else default_step
+        if not self.filter_step > 0:
+            raise ValueError(f"filter_step must be positive, got {filter_step}")
+        self.reset_routing_stats()
+
+    @torch.no_grad()
+    def _initialise_from_experts(self, occupancies: list | None) -> None:
+        fspec = self.config.filter
+        if self.density_filter is not None:
+            index = 0 if fspec["init"] == "lowest" else self.num_experts - 1
+            source = self.experts[index]
+            grid = occupancies[index] if occupancies is not None else None
+            if isinstance(grid, dict):
+                grid = OccupancyGrid.from_state_dict(grid)
+
+            def density(x: Tensor) -> Tensor:
+                sigma = source.density(x)
+                return sigma if grid is None else torch.where(grid.query(x), sigma, torch.zeros_like(sigma))
+
+            was_training = source.training
+            source.eval()
+            self.density_filter.bake(density, self.aabb)
+            source.train(was_training)
+        if self.gate is not None and self.config.gate["init"] == "expert":
+            lowest = self.experts[0]
+            grid = getattr(lowest, "feature_grid", None)
+            if not isinstance(grid, DenseGrid):
+                raise ValueError(f"gate init 'expert' needs a dense lowest expert with a feature_grid, got {lowest.family!r}")
+            if not torch.allclose(lowest.aabb, self.aabb):
+                raise ValueError("gate init 'expert' needs the lowest expert's box to be the mixture's box")
+            self.gate.init_from_grid(grid)
+
+    # ---- configuration -------------------------------------------------------------------------
+    def set_filter_step(self, step: float) -> None:
+        """The world-unit step the filter's alpha is computed for (set it to the render step)."""
+        if not float(step) > 0:
+            raise ValueError(f"filter_step must be positive, got {step}")
+        self.filter_step = float(step)
+
+    def init_kwargs(self) -> dict[str, Any]:
+        return {
+            "experts": [_expert_spec(e) for e in self.experts],
+            "config": asdict(self.config),
+            "filter_step": self.filter_step,
+            "restored": True,
+        }
+
+    # ---- the routed evaluation -------------------------------------------------------------------
+    def _route(self, x: Tensor, d: Tensor | None, with_rgb: bool, want_probs: bool = False):
+        """(rgb [N,3] or None, sigma [N], G(x) [N,M] or None, points per expert, points kept).
+
+        Filtered points get zeros everywhere; G(x) only with ``want_probs``."""
+        n, m, dtype = x.shape[0], self.num_experts, x.dtype
+        xn = self.normalize(x)
+        training = self.training and torch.is_grad_enabled()
+
+        # Sec. 3.2: drop empty space before the gate.
+        kept: Tensor | None = None  # None: every point survives (no index copies at all)
+        alpha_d = None
+        if self.density_filter is not None:
+            learn = training and self.density_filter.learned
+            with torch.set_grad_enabled(learn):
+                alpha_d = self.density_filter.alpha(xn, self.filter_step)
+            kept_idx = (alpha_d.detach() > self.density_filter.threshold).nonzero().squeeze(1)
+            if kept_idx.numel() < n:
+                kept = kept_idx
+        xf = xn if kept is None else xn[kept]
+        num_kept = xf.shape[0]
+
+        # Sec. 3.3 / 3.4: probabilities, top-k, dispatch.
+        probs = None
+        if self.gate is None:  # ensemble
+            values = torch.full((num_kept, m), 1.0 / m, dtype=dtype, device=x.device)
+            indices = torch.arange(m, device=x.device).expand(num_kept, m)
+        else:
+            df = None
+            if self.gate.use_dirs:
+                df = d if d is not None else torch.zeros_like(x)  # density(x) has no view: route as for d = 0
+                df = df if kept is None else df[kept]
+            probs = self.gate(xf, df)
+            # renormalised only for k > 1, as the authors do: a k = 1 weight of 1 would cut the gate
+            # off from the photometric loss
+            values, indices = top_k(probs, self.k, self.config.renormalize and self.k > 1)
+        routed = dispatch(values, indices, m)
+
+        combiner = Combiner(n, self.config.combine, self.filter_step, dtype, x.device, with_rgb)
+        for i, expert in enumerate(self.experts):
+            if routed.counts[i] == 0:
+                continue  # an expert without points costs nothing
+            local, weight = routed.expert(i)
+            index = local if kept is None else (kept if local is None else kept[local])
+            xi = x if index is None else x[index]
+            if with_rgb:
+                di = d if index is None else d[index]
+                rgb_i, sigma_i = expert(xi, di)
+                combiner.add(index, weight, sigma_i, rgb_i)
+            else:
+                combiner.add(index, weight, expert.density(xi))
+        sigma = combiner.sigma()
+
+        if training:
+            self._report_training_losses(probs, routed.counts, num_kept, alpha_d, kept, sigma)
+        full_probs = None
+        if want_probs:
+            full_probs = torch.zeros(n, m, dtype=values.dtype, device=x.device)
+            p = probs if probs is not None else values
+            full_probs = full_probs.index_copy(0, kept, p) if kept is not None else p
+        return combiner.rgb, sigma, full_probs, routed.counts, num_kept
+
+    def _report_training_losses(self, probs, counts, num_kept, alpha_d, kept, sigma) -> None:
+        if probs is not None and self.config.lambda_aux > 0:
+            aux = load_balance_loss(probs, counts, self.aux_weights, self.config.normalizer, self.k)
+            self.report_loss("aux", self.config.lambda_aux * aux)
+        if alpha_d is not None and self.density_filter.learned and num_kept > 0:
+            # Distil V_D towards the mixture on the points it let through.
+            a_d = alpha_d if kept is None else alpha_d[kept]
+            s = sigma.detach() if kept is None else sigma.detach()[kept]
+            a_mix = alpha_from_density(s, torch.full_like(s, self.filter_step))
+            w = self.config.filter["distill_weight"]
+            self.report_loss("filter", w * torch.mean((a_d - a_mix.to(a_d.dtype)) ** 2))
+
+    def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+        rgb, sigma, _, counts, num_kept = self._route(x, d, with_rgb=True)
+        self._record_routing(x.shape[0], num_kept, counts)
+        return rgb, sigma
+
+    def gate_and_density(self, x: Tensor, d: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """(sigma [N], G(x) [N, M]) from density-only expert passes; G = 0 for filtered points
+        and 1/M everywhere for the ensemble (what the Fig. 5 pictures render)."""
+        _, sigma, probs, _, _ = self._route(x, d, with_rgb=False, want_probs=True)
+        return sigma, probs
+
+    def density(self, x: Tensor) -> Tensor:
+        """The mixture's density: filter, gate and the routed experts' density-only passes."""
+        return self._route(x, None, with_rgb=False)[1]
+
+    def skip_density(self, x: Tensor) -> Tensor:
+        """V_D's density (what the renderer and occupancy grid skip empty space with)."""
+        if self.density_filter is None:
+            return self.density(x)
+        return self.density_filter.density(self.normalize(x))
+
+    # ---- routing statistics ----------------------------------------------------------------------
+    def reset_routing_stats(self) -> None:
+        self._routing = {"points": 0, "kept": 0, "counts": [0] * self.num_experts}
+
+    def _record_routing(self, n: int, num_kept: int, counts: list[int]) -> None:
+        r = self._routing
+        r["points"] += n
+        r["kept"] += num_kept
+        r["counts"] = [a + b for a, b in zip(r["counts"], counts)]
+        self.report_stat("moe/filtered_fraction", 1.0 - num_kept / n if n else 0.0)
+        total = sum(counts)
+        for i, c in enumerate(counts):
+            self.report_stat(f"moe/share_expert{i}", c / total if total else 0.0)
+
+    def routing_stats(self) -> dict[str, Any]:
+        """Accumulated over every forward since the last :meth:`reset_routing_stats`:
+        points given, points past the filter, (point, expert) evaluations per expert and their
+        shares (shares sum to 1; with top-k each kept point counts k times)."""
+        r = self._routing
+        total = sum(r["counts"])
+        return {
+            "points": r["points"],
+            "points_kept": r["kept"],
+            "filtered_fraction": 1.0 - r["kept"] / r["points"] if r["points"] else 0.0,
+            "evaluations_per_expert": list(r["counts"]),
+            "share_per_expert": [c / total if total else 0.0 for c in r["counts"]],
+            "top_k": self.k,
+        }
+
+    # ---- accounting ------------------------------------------------------------------------------
+    def resolution(self) -> dict[str, Any]:
+        per = [e.resolution() for e in self.experts]
+        finest = max(range(len(per)), key=lambda i: _voxel_count(self.experts[i]))
+        return {
+            "voxel_grid": list(per[finest]["voxel_grid"]),
+            "experts": per,
+            "gate": self.gate.describe() if self.gate is not None else None,
+            "filter": list(self.density_filter.shape) if self.density_filter is not None else None,
+            "top_k": self.k,
+            "ensemble": self.config.ensemble,
+        }
+
+    def flops_per_point(self) -> dict[str, float]:
+        """Nominal: filter + gate + k/M of the experts' summed cost (balanced routing).  What
+        a render really costs is what the experts, gate and filter record in a FlopMeter."""
+        share = self.k / self.num_experts
+        filt = float(cost.trilinear_flops(1)) if self.density_filter is not None else 0.0
+        gate = self.gate.flops_per_point() if self.gate is not None else 0.0
+        per = [e.flops_per_point() for e in self.experts]
+        return {
+            "forward": filt + gate + share * sum(p["forward"] for p in per),
+            "density": filt + gate + share * sum(p["density"] for p in per),
+        }
+
+    def param_groups(self) -> list[dict[str, Any]]:
+        groups = []
+        for i, e in enumerate(self.experts):
+            for g in e.param_groups():
+                groups.append({**g, "name": f"expert{i}/{g['name']}", "params": list(g["params"])})
+        if self.gate is not None:
+            groups += self.gate.param_groups(self.config.gate["lr_grid"], self.config.gate["lr_mlp"])
+        if self.density_filter is not None:
+            groups += self.density_filter.param_groups(self.config.filter["lr"])
+        return [g for g in groups if g["params"]]
+
+    def regularization(self) -> dict[str, Tensor]:
+        if not self.config.expert_regularization:
+            return {}
+        return {f"expert{i}/{k}": v for i, e in enumerate(self.experts) for k, v in e.regularization().items()}
+
+    def update_schedule(self, step: int) -> bool:
+        """The experts' own schedules (upsampling) are not replayed during the joint finetune."""
+        return False
+
+    def counted_tensors(self) -> dict[str, Tensor]:
+        out: dict[str, Tensor] = {}
+        for i, e in enumerate(self.experts):
+            out.update({f"expert{i}.{k}": v for k, v in e.counted_tensors().items()})
+        if self.gate is not None:
+            out.update({f"gate.{k}": v for k, v in self.gate.named_parameters()})
+        if self.density_filter is not None:
+            out["filter.grid"] = self.density_filter.grid.grid  # a copy, so it counts on its own
+        return out
+
+    def extra_images(self, render_view) -> dict[str, Tensor]:
+        from moenerf.moe.visualize import gate_pictures
+
+        return gate_pictures(self, render_view)
+
+
+def build_moe(
+    experts: list[Field],
+    cfg: MoEConfig | dict | None = None,
+    filter_step: float | None = None,
+    occupancies: list | None = None,
+) -> MoEField:
+    """The mixture of ``experts`` (sorted by increasing resolution) under ``cfg``; ``occupancies``:
+    the experts' trained empty-space grids (see :class:`MoEField`), strongly recommended."""
+    return MoEField(list(experts), cfg, filter_step=filter_step, occupancies=occupancies)

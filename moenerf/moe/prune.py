@@ -1,0 +1,280 @@
+"""||w||_0 of a mixture after pruning the grid entries no routed point ever reads.
+
+In a sparse mixture most of an expert's grid is never read: the gate sends that
+region to another expert, or the density filter drops it.  ``prune_unread`` renders
+the given rays through the mixture (the routed evaluation), records which vertices
+of which grids were read, zeroes all the others and returns the counts.  The
+mixture then renders *identically* on those rays (every value it reads is
+untouched), while ||w||_0 drops.  This is our reading of the paper's small MoE
+||w||_0 (reference/authors-code.md section 7: "reachable" parameters).
+
+What is pruned, by encoding type (a registry: a new encoding adds one tracker), exactly:
+
+* :class:`~moenerf.fields.encoding.DenseGrid` (dense experts' density and feature grids)
+  and the dense gate's channels-last V_G (rows of its stencils, as below): a trilinear read touches the 8 vertices of the point's cell; we
+  mark them with a small tolerance (a third vertex per axis when a point sits within
+  1e-3 voxel of a cell face), which only ever keeps more;
+* TensoRF's ``VMEncoding`` (factorized experts and gates): the plane and line rows of
+  every stencil its ``corners`` computes; the appearance VM reads through the density
+  VM's stencils, a per-family link (``FAMILY_SHARED_STENCILS``);
+* ``HashEncoding`` (hash experts and gates): the table rows of every corner of every
+  level, collisions included;
+* MLP weights are read by every point and are never pruned;
+* V_D (the density filter) is not pruned: the renderer's empty-space skip and the
+  occupancy grid read it everywhere in the box, and zero is not "empty" for a raw density;
+* any other module with parameters is left whole and listed under ``not_pruned``.
+
+A second render of the same rays checks the claim (``verify``): if any output moved, every
+pruned tensor is restored and the report says ``verified: False``.
+
+Renders agree only under the same occupancy grid: pass the one the evaluation uses, or
+``occupancy_resolution`` to build it the evaluator's way from ``skip_density`` (V_D, which
+pruning leaves intact, so a rebuilt grid is the same).  Pruning is in place: prune a
+``copy.deepcopy`` of a mixture you still want to train or to picture expert by expert.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import torch
+from torch import Tensor, nn
+
+from moenerf.data.scene import Scene
+from moenerf.fields.encoding import DenseGrid
+from moenerf.metrics.params import count_nonzero
+from moenerf.occupancy import OccupancyGrid
+from moenerf.render import RenderSettings, render_image
+
+# Vertices within this many voxels of a point's cell are marked read as well (rounding slack).
+READ_TOLERANCE = 1e-3
+_MARK_CHUNK = 1 << 16
+
+
+class DenseGridReads:
+    """Which vertices of a DenseGrid were read by trilinear lookups (hooked on its forward)."""
+
+    def __init__(self, grid: DenseGrid) -> None:
+        self.grid = grid
+        self.read = torch.zeros(grid.shape, dtype=torch.bool, device=grid.grid.device)
+
+    def install(self) -> Callable[[], None]:
+        handle = self.grid.register_forward_pre_hook(lambda mod, args: self.mark(args[0]))
+        return handle.remove
+
+    @torch.no_grad()
+    def mark(self, xn: Tensor) -> None:
+        """xn: [P, 3] in [-1, 1]: x indexes the grid's first spatial axis (DenseGrid's layout)."""
+        xn = xn.detach().reshape(-1, 3)
+        xn = xn[torch.isfinite(xn).all(dim=-1)]
+        shape = torch.tensor(self.grid.shape, device=xn.device)
+        strides = torch.tensor([self.grid.shape[1] * self.grid.shape[2], self.grid.shape[2], 1], device=xn.device)
+        flat = self.read.view(-1)
+        for s in range(0, xn.shape[0], _MARK_CHUNK):
+            u = (xn[s : s + _MARK_CHUNK].double() + 1.0) * 0.5 * (shape - 1).double()  # align_corners=True
+            a = torch.floor(u - READ_TOLERANCE).long()
+            b = torch.floor(u + READ_TOLERANCE).long() + 1
+            candidates = torch.stack([a, a + 1, b], dim=-1)  # [P, 3 axes, 3 candidates]
+            cx, cy, cz = candidates[:, 0, :, None, None], candidates[:, 1, None, :, None], candidates[:, 2, None, None, :]
+            cx, cy, cz = torch.broadcast_tensors(cx, cy, cz)
+            idx = torch.stack([cx, cy, cz], dim=-1).reshape(-1, 3)
+            valid = ((idx >= 0) & (idx < shape)).all(dim=-1)
+            flat[(idx[valid] * strides).sum(dim=-1)] = True
+
+    def absorb(self, other: "DenseGridReads") -> None:
+        self.read |= other.read
+
+    @torch.no_grad()
+    def prune(self) -> dict[str, int]:
+        self.grid.grid.data[:, :, ~self.read] = 0
+        return {"entries": int(self.read.numel()), "read_entries": int(self.read.sum()), "channels": self.grid.channels}
+
+
+class _RowReads:
+    """Rows of [R, C] tables read through an encoding's ``corners`` stencils (VM, hash): every
+    stencil row counts as read, whatever its weight, so the gathered sums are bit-identical."""
+
+    tables: tuple[str, ...] = ()
+
+    def __init__(self, encoding: nn.Module) -> None:
+        self.encoding = encoding
+        self.read = {name: torch.zeros(getattr(encoding, name).shape[0], dtype=torch.bool) for name in self.tables}
+
+    def _rows(self, stencil) -> dict[str, Tensor]:  # pragma: no cover - per encoding
+        raise NotImplementedError
+
+    def install(self) -> Callable[[], None]:
+        original = self.encoding.corners  # the bound method
+
+        def corners(xn):
+            stencil = original(xn)
+            for name, rows in self._rows(stencil).items():
+                self.read[name][rows.reshape(-1).cpu()] = True
+            return stencil
+
+        self.encoding.corners = corners  # an instance attribute shadows the method
+        return lambda: delattr(self.encoding, "corners")
+
+    def absorb(self, other: "_RowReads") -> None:
+        for name in self.tables:
+            self.read[name] |= other.read[name]
+
+    @torch.no_grad()
+    def prune(self) -> dict[str, int]:
+        out = {"entries": 0, "read_entries": 0}
+        for name in self.tables:
+            table = getattr(self.encoding, name)
+            table.data[~self.read[name].to(table.device)] = 0
+            out["entries"] += int(self.read[name].numel())
+            out["read_entries"] += int(self.read[name].sum())
+        out["channels"] = int(getattr(self.encoding, self.tables[0]).shape[1])
+        return out
+
+
+class VMReads(_RowReads):
+    tables = ("planes", "lines")
+
+    def _rows(self, c) -> dict[str, Tensor]:
+        return {"planes": c.plane_idx, "lines": c.line_idx}
+
+
+class DenseTableReads(_RowReads):
+    tables = ("table",)
+
+    def _rows(self, stencil) -> dict[str, Tensor]:
+        return {"table": stencil[0]}
+
+
+class HashReads(_RowReads):
+    tables = ("table",)
+
+    def _rows(self, stencil) -> dict[str, Tensor]:
+        return {"table": stencil[0]}
+
+
+def _trackers() -> dict[type, Callable[[nn.Module], Any]]:
+    """Encoding type -> read tracker (the factorized and hash families register when present)."""
+    from moenerf.moe.gate import DenseTable
+
+    out: dict[type, Callable[[nn.Module], Any]] = {DenseGrid: DenseGridReads, DenseTable: DenseTableReads}
+    try:
+        from moenerf.fields.tensorf import VMEncoding
+
+        out[VMEncoding] = VMReads
+    except ImportError:  # pragma: no cover - family not installed
+        pass
+    try:
+        from moenerf.fields.hash_grid import HashEncoding
+
+        out[HashEncoding] = HashReads
+    except ImportError:  # pragma: no cover
+        pass
+    return out
+
+
+# Family -> (reader, source): the reader's tables are indexed by the source's stencils, so it
+# has read exactly what the source read (TensoRF's appearance VM shares the density VM's corners).
+FAMILY_SHARED_STENCILS: dict[str, tuple[tuple[str, str], ...]] = {"tensorf": (("app_vm", "density_vm"),)}
+_MLP_TYPES = (nn.Linear, nn.LayerNorm)
+
+
+def _rays_of(rays, splits: tuple[str, ...]) -> tuple[Tensor, Tensor]:
+    if isinstance(rays, Scene):
+        os_, ds_ = [], []
+        for name in splits:
+            o, d = rays.split(name).rays()
+            os_.append(o.reshape(-1, 3))
+            ds_.append(d.reshape(-1, 3))
+        return torch.cat(os_), torch.cat(ds_)
+    if isinstance(rays, (tuple, list)) and len(rays) == 2:
+        return rays[0].reshape(-1, 3), rays[1].reshape(-1, 3)
+    raise TypeError(f"prune_unread needs a Scene or (origins, dirs), got {type(rays).__name__}")
+
+
+@torch.no_grad()
+def prune_unread(
+    moe,
+    rays: Scene | tuple[Tensor, Tensor],
+    settings: RenderSettings,
+    occupancy: OccupancyGrid | None = None,
+    occupancy_resolution: int = 0,
+    splits: tuple[str, ...] = ("test",),
+    chunk: int = 8192,
+    verify: bool = True,
+) -> dict[str, Any]:
+    """Render ``rays`` (a Scene's ``splits``, or (origins, dirs)) through ``moe``, zero every grid
+    entry not read, and return {"rays", "nonzero_before", "nonzero_after", "total", "grids",
+    "not_pruned", "verified", "convention"}.  With ``verify`` the rays are rendered again: if
+    anything changed (a read no tracker saw), every pruned tensor is restored and ``verified``
+    is False.  See the module docstring for what is pruned."""
+    origins, dirs = _rays_of(rays, splits)
+    device = moe.aabb.device
+    origins, dirs = origins.to(device), dirs.to(device)
+    was_training = moe.training
+    moe.eval()
+    if occupancy is None and occupancy_resolution > 0:
+        occupancy = OccupancyGrid(moe.aabb, occupancy_resolution)
+        occupancy.update(moe.skip_density, settings.step_size, settings.skip_threshold)
+
+    skip = set()
+    if getattr(moe, "density_filter", None) is not None:
+        skip = {id(m) for m in moe.density_filter.modules()}
+    factories = _trackers()
+    trackers: dict[str, Any] = {}
+    not_pruned: dict[str, str] = {}
+    for name, module in moe.named_modules():
+        if id(module) in skip or module is moe:
+            continue
+        factory = next((f for t, f in factories.items() if isinstance(module, t)), None)
+        if factory is not None:
+            trackers[name] = factory(module)
+        elif not isinstance(module, _MLP_TYPES) and any(True for _ in module.parameters(recurse=False)):
+            not_pruned[name] = type(module).__name__
+    # parameters nested inside a tracked encoding are its own tables
+    not_pruned = {n: t for n, t in not_pruned.items() if not any(n.startswith(tn + ".") for tn in trackers)}
+
+    before = count_nonzero(moe)
+    removers = [t.install() for t in trackers.values()]
+    try:
+        reference = render_image(moe, origins, dirs, settings, occupancy, chunk)
+    finally:
+        for remove in removers:
+            remove()
+        moe.train(was_training)
+    for i, expert in enumerate(getattr(moe, "experts", [])):
+        for reader, source in FAMILY_SHARED_STENCILS.get(expert.family, ()):
+            r, src = trackers.get(f"experts.{i}.{reader}"), trackers.get(f"experts.{i}.{source}")
+            if r is not None and src is not None:
+                r.absorb(src)
+
+    backup = {name: [p.detach().clone() for p in t_mod.parameters()] for name, t_mod in _tracked_modules(trackers).items()}
+    grids = {name: tracker.prune() for name, tracker in trackers.items()}
+    verified = None
+    if verify:
+        moe.eval()
+        again = render_image(moe, origins, dirs, settings, occupancy, chunk)
+        moe.train(was_training)
+        verified = all(torch.equal(reference[k], again[k]) for k in ("rgb", "opacity", "depth"))
+        if not verified:
+            for name, module in _tracked_modules(trackers).items():
+                for p, saved in zip(module.parameters(), backup[name]):
+                    p.data.copy_(saved)
+    after = count_nonzero(moe)
+    return {
+        "rays": int(origins.shape[0]),
+        "nonzero_before": before["nonzero"],
+        "nonzero_after": after["nonzero"],
+        "total": after["total"],
+        "grids": grids,
+        "not_pruned": not_pruned,
+        "verified": verified,
+        "convention": (
+            "grid entries (dense vertices, VM plane/line rows, hash-table rows) not read by any routed point "
+            "of these rays are zeroed; MLPs and the density filter V_D are kept whole; modules listed in "
+            "not_pruned are kept whole"
+        ),
+    }
+
+
+def _tracked_modules(trackers: dict[str, Any]) -> dict[str, nn.Module]:
+    return {name: (t.grid if isinstance(t, DenseGridReads) else t.encoding) for name, t in trackers.items()}

@@ -1,0 +1,139 @@
+"""||w||_0 after pruning unread grid entries: the pruned mixture renders identically."""
+
+import pytest
+import torch
+from torch import nn
+
+from moenerf.fields.base import Field
+from moenerf.fields.encoding import DenseGrid
+from moenerf.metrics.params import count_nonzero
+from moenerf.moe import MoEConfig, build_moe, prune_unread
+from moenerf.moe.prune import DenseGridReads
+from moenerf.occupancy import OccupancyGrid
+from moenerf.render import render_image
+
+from test_moe_helpers import AABB, dense_experts, family_experts, rays, settings
+
+
+def test_a_point_inside_a_cell_reads_its_eight_corners():
+    grid = DenseGrid(2, (5, 5, 5))
+    reads = DenseGridReads(grid)
+    # cell (1, 2, 3): vertex coordinates u = (xn + 1) / 2 * 4
+    u = torch.tensor([[1.3, 2.6, 3.1]])
+    reads.mark(u / 4 * 2 - 1)
+    marked = reads.read.nonzero().tolist()
+    assert len(marked) == 8
+    assert sorted(marked) == sorted([[1 + a, 2 + b, 3 + c] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+
+
+def test_marked_vertices_are_all_a_lookup_depends_on():
+    grid = DenseGrid(1, (6, 7, 5), init_std=1.0)
+    xn = torch.rand(50, 3) * 2.2 - 1.1  # some outside the box
+    reads = DenseGridReads(grid)
+    reads.mark(xn)
+    before = grid(xn)
+    reads.prune()
+    assert torch.equal(grid(xn), before)
+    assert 0 < int(reads.read.sum()) < reads.read.numel()
+
+
+def test_pruned_mixture_renders_identically_with_fewer_nonzeros():
+    moe = build_moe(dense_experts(), MoEConfig(top_k=1, gate={"resolution": 8})).eval()
+    o, d = rays(200)
+    st = settings(moe.filter_step)
+    with torch.no_grad():
+        before = render_image(moe, o, d, st)
+    nonzero = count_nonzero(moe)["nonzero"]
+    report = prune_unread(moe, (o, d), st)
+    with torch.no_grad():
+        after = render_image(moe, o, d, st)
+    assert torch.equal(before["rgb"], after["rgb"]) and torch.equal(before["opacity"], after["opacity"])
+    assert report["nonzero_before"] == nonzero
+    assert report["nonzero_after"] == count_nonzero(moe)["nonzero"] < nonzero
+    assert {"experts.0.density_grid", "experts.2.feature_grid", "gate.encoding"} <= set(report["grids"])
+    assert not any(name.startswith("density_filter") for name in report["grids"])  # V_D is kept whole
+    assert report["not_pruned"] == {} and report["rays"] == 200
+
+
+def test_pruning_under_an_occupancy_grid_the_evaluator_would_rebuild():
+    moe = build_moe(dense_experts(), MoEConfig(top_k=2, gate={"resolution": 8})).eval()
+    o, d = rays(100)
+    st = settings(moe.filter_step)
+    occ = OccupancyGrid(moe.aabb, 12)
+    occ.update(moe.skip_density, st.step_size, st.skip_threshold)
+    with torch.no_grad():
+        before = render_image(moe, o, d, st, occ)
+    report = prune_unread(moe, (o, d), st, occupancy_resolution=12)
+    rebuilt = OccupancyGrid(moe.aabb, 12)
+    rebuilt.update(moe.skip_density, st.step_size, st.skip_threshold)  # V_D untouched: same grid
+    assert torch.equal(rebuilt.occupied, occ.occupied)
+    with torch.no_grad():
+        after = render_image(moe, o, d, st, rebuilt)
+    assert torch.equal(before["rgb"], after["rgb"])
+    assert report["nonzero_after"] < report["nonzero_before"]
+
+
+class TableField(Field):
+    """An expert whose parameters live in a module no tracker knows (reported as not pruned)."""
+
+    family = "test-table"
+
+    def __init__(self, aabb=AABB):
+        super().__init__(aabb)
+        self._init_kwargs = {"aabb": AABB}
+        self.table = nn.Embedding(8, 4)
+
+    def density(self, x):
+        return self.table.weight[0, 0].abs() + 0 * x[:, 0]
+
+    def forward(self, x, d):
+        return torch.sigmoid(self.table.weight[0, 1:].expand(x.shape[0], 3)), self.density(x)
+
+    def resolution(self):
+        return {"voxel_grid": [4, 4, 4]}
+
+
+def test_unknown_encodings_are_left_whole_and_reported():
+    moe = build_moe([TableField(), TableField()], MoEConfig(top_k=1, gate={"resolution": 4}, filter={"init": "none"}))
+    o, d = rays(10)
+    report = prune_unread(moe, (o, d), settings(0.1, skip=0.0))
+    assert report["not_pruned"] == {"experts.0.table": "Embedding", "experts.1.table": "Embedding"}
+
+
+def test_bad_rays_are_named():
+    moe = build_moe(dense_experts(), MoEConfig(top_k=1, gate={"resolution": 4}))
+    with pytest.raises(TypeError, match="needs a Scene or"):
+        prune_unread(moe, torch.zeros(3, 3), settings(0.1))
+
+
+@pytest.mark.parametrize("family", ["tensorf", "hash"])
+def test_factorized_and_hash_experts_prune_exactly(family):
+    pytest.importorskip(f"moenerf.fields.{'tensorf' if family == 'tensorf' else 'hash_grid'}")
+    grid = "factorized" if family == "tensorf" else "hash"
+    gate = {"grid": grid, "resolution": 6, "channels": 4, "hash_log2_size": 8}
+    moe = build_moe(family_experts(family), MoEConfig(top_k=1, gate=gate, filter={"init": "highest"})).eval()
+    o, d = rays(60)
+    st = settings(moe.filter_step, skip=0.0)
+    with torch.no_grad():
+        before = render_image(moe, o, d, st)
+    report = prune_unread(moe, (o, d), st)
+    with torch.no_grad():
+        after = render_image(moe, o, d, st)
+    assert report["verified"] is True and report["not_pruned"] == {}
+    assert torch.equal(before["rgb"], after["rgb"])
+    assert report["nonzero_after"] < report["nonzero_before"]
+    assert "gate.encoding" in report["grids"]
+
+
+def test_a_missed_read_is_caught_and_rolled_back(monkeypatch):
+    pytest.importorskip("moenerf.fields.tensorf")
+    from moenerf.moe import prune as prune_module
+
+    monkeypatch.setattr(prune_module, "FAMILY_SHARED_STENCILS", {})  # forget that app_vm reads via density_vm
+    moe = build_moe(family_experts("tensorf"), MoEConfig(top_k=1, gate={"resolution": 4})).eval()
+    o, d = rays(40)
+    st = settings(moe.filter_step, skip=0.0)
+    state = {k: v.clone() for k, v in moe.state_dict().items()}
+    report = prune_unread(moe, (o, d), st)
+    assert report["verified"] is False and report["nonzero_after"] == report["nonzero_before"]
+    assert all(torch.equal(v, state[k]) for k, v in moe.state_dict().items())

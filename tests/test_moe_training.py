@@ -1,0 +1,42 @@
+"""The mixture goes through the trainer and the evaluator like any field."""
+
+import json
+
+import pytest
+import torch
+
+from moenerf.evaluate import EvalConfig, evaluate_field
+from moenerf.moe import MoEConfig, MoEField, build_moe
+from moenerf.train import TrainConfig, train_field
+
+from scenes import make_scene
+from test_moe_helpers import dense_experts
+
+
+def _cfg(steps, **kw):
+    base = dict(steps=steps, batch_rays=64, occupancy_every=0, checkpoint_every=2, log_every=1, progress=False)
+    return TrainConfig(**{**base, **kw})
+
+
+@pytest.mark.slow  # the optimizer's first construction imports torch._dynamo: ~7 s on the shared CPU
+def test_finetune_reports_aux_loss_and_routing_and_resumes(tmp_path):
+    scene = make_scene(n_train=2, n_test=1, size=8)
+    moe = build_moe(dense_experts(), MoEConfig(top_k=2, gate={"resolution": 8}))
+    result = train_field(moe, scene, _cfg(3), out_dir=tmp_path)
+    rec = result.history[-1]
+    assert "loss/aux" in rec and rec["loss/aux"] > 0
+    assert "stat/moe/share_expert0" in rec and 0 <= rec["stat/moe/filtered_fraction"] <= 1
+    resumed = train_field(result.field, scene, _cfg(5), out_dir=tmp_path)
+    assert resumed.start_step == 3 and resumed.final_step == 5 and isinstance(resumed.field, MoEField)
+    assert all(torch.isfinite(p).all() for p in resumed.field.parameters())
+
+
+def test_evaluation_writes_gate_pictures_next_to_the_renders(tmp_path):
+    scene = make_scene(n_train=1, n_test=1, size=12)  # SSIM needs 11x11
+    moe = build_moe(dense_experts(), MoEConfig(top_k=2, gate={"resolution": 8}))
+    results = evaluate_field(moe, scene, EvalConfig(occupancy_resolution=8), out_dir=tmp_path)
+    names = {p.name for p in (tmp_path / "renders").iterdir()}
+    assert {"r_0.png", "r_0_gate_assignment.png", "r_0_gate_expert2.png", "r_0_expert0.png"} <= names
+    assert results["field"]["family"] == "moe"
+    assert json.loads((tmp_path / "results.json").read_text())["metrics"]["gflops_per_image"] > 0
+    assert moe.routing_stats()["points"] > 0
