@@ -72,3 +72,114 @@ class MLP(nn.Sequential):
                 layers.append(nn.ReLU(inplace=True))
         super().__init__(*layers)
         self.widths = list(widths)
+
+
+# ---- spherical harmonics (Instant-NGP's view encoding) -------------------------------------------
+# Real, orthonormal spherical harmonics on the unit sphere up to degree 4 (l = 0..3, 16 functions),
+# in the usual graphics sign convention.  The constants are sqrt((2l+1)/(4 pi) (l-|m|)!/(l+|m|)!)
+# times the Legendre factors, written out.
+_SH_C0 = 0.28209479177387814
+_SH_C1 = 0.4886025119029199
+_SH_C2 = (1.0925484305920792, 0.31539156525252005, 0.5462742152960396)
+_SH_C3 = (0.5900435899266435, 2.890611442640554, 0.4570457994644658, 0.3731763325901154, 1.445305721320277)
+
+
+def spherical_harmonics_dim(degree: int) -> int:
+    return degree * degree
+
+
+def spherical_harmonics(d: Tensor, degree: int = 4) -> Tensor:
+    """Real SH basis of unit directions d: [P, 3] -> [P, degree^2] (degree 1..4: bands l < degree)."""
+    if not 1 <= degree <= 4:
+        raise ValueError(f"spherical harmonics degree must be 1..4, got {degree}")
+    x, y, z = d.unbind(-1)
+    out = [torch.full_like(x, _SH_C0)]
+    if degree > 1:
+        out += [-_SH_C1 * y, _SH_C1 * z, -_SH_C1 * x]
+    if degree > 2:
+        xx, yy, zz = x * x, y * y, z * z
+        out += [
+            _SH_C2[0] * x * y,
+            -_SH_C2[0] * y * z,
+            _SH_C2[1] * (3.0 * zz - 1.0),
+            -_SH_C2[0] * x * z,
+            _SH_C2[2] * (xx - yy),
+        ]
+    if degree > 3:
+        out += [
+            _SH_C3[0] * y * (yy - 3.0 * xx),
+            _SH_C3[1] * x * y * z,
+            _SH_C3[2] * y * (1.0 - 5.0 * zz),
+            _SH_C3[3] * z * (5.0 * zz - 3.0),
+            _SH_C3[2] * x * (1.0 - 5.0 * zz),
+            _SH_C3[4] * z * (xx - yy),
+            _SH_C3[0] * x * (3.0 * yy - xx),
+        ]
+    return torch.stack(out, dim=-1)
+
+
+# ---- weighted row gathers (the interpolation kernel of the factorised and hashed grids) ------------
+class _WeightedRowGather(torch.autograd.Function):
+    """out_t[q] = sum_k w[q, k] * table_t[idx[q, k]] for every table t (all share idx and w).
+
+    Forward is ``embedding_bag(mode="sum", per_sample_weights=w)``: one fused gather-and-weigh
+    kernel, several times faster on the CPU than gathering [Q, K, C] and reducing.  The table
+    gradient is the transposed sparse product W^T g, done without materialising [Q, K, C]:
+    for narrow tables (hash levels: C <= 4) one weighted ``bincount`` per channel, for wide
+    ones (VM planes) a sort of the indices once, shared by all tables, then one embedding_bag
+    over g.  Indices may be int32 (faster gathers) or int64.
+    The gradient of w (hence of positions) is computed only when asked for.
+    """
+
+    @staticmethod
+    def forward(ctx, idx: Tensor, w: Tensor, *tables: Tensor):
+        ctx.save_for_backward(idx, w, *tables)
+        return tuple(F.embedding_bag(idx, t, mode="sum", per_sample_weights=w) for t in tables)
+
+    @staticmethod
+    def backward(ctx, *grads: Tensor):
+        idx, w, *tables = ctx.saved_tensors
+        flat_idx = idx.reshape(-1)
+        order = None
+        table_grads: list[Tensor | None] = []
+        for i, (t, g) in enumerate(zip(tables, grads)):
+            if g is None or not ctx.needs_input_grad[2 + i]:
+                table_grads.append(None)
+                continue
+            g = g.contiguous()
+            rows, channels = t.shape
+            if channels <= 4:
+                # narrow tables (hash levels): one weighted histogram per channel
+                out = g.new_empty(rows, channels)
+                for c in range(channels):
+                    out[:, c] = torch.bincount(flat_idx, weights=(g[:, c : c + 1] * w).reshape(-1), minlength=rows)
+                table_grads.append(out)
+            else:
+                # wide tables (VM planes): sort the indices once, then one fused weighted sum per row
+                if order is None:
+                    sorted_idx, order = torch.sort(flat_idx)
+                    counts = torch.bincount(sorted_idx, minlength=rows)
+                    offsets = torch.zeros(rows, dtype=torch.long, device=idx.device)
+                    torch.cumsum(counts[:-1], 0, out=offsets[1:])
+                    source_rows = torch.div(order, idx.shape[1], rounding_mode="floor")
+                    source_w = w.reshape(-1)[order]
+                table_grads.append(
+                    F.embedding_bag(source_rows, g, offsets, mode="sum", per_sample_weights=source_w.to(g.dtype))
+                )
+        grad_w = None
+        if ctx.needs_input_grad[1]:
+            grad_w = torch.zeros_like(w)
+            for t, g in zip(tables, grads):
+                if g is not None:
+                    grad_w = grad_w + (F.embedding(idx, t) * g[:, None, :]).sum(-1)
+        return (None, grad_w, *table_grads)
+
+
+def weighted_row_gather(idx: Tensor, w: Tensor, *tables: Tensor) -> tuple[Tensor, ...]:
+    """For each table [R, C]: [Q, C] with row q = sum_k w[q, k] * table[idx[q, k]].
+
+    idx: [Q, K] int32 or int64 in [0, R); w: [Q, K] of the tables' dtype.  Differentiable in the tables
+    and in w.  Q = 0 gives empty outputs."""
+    if idx.shape[0] == 0:
+        return tuple(t.new_zeros(0, t.shape[1]) for t in tables)
+    return _WeightedRowGather.apply(idx, w, *tables)

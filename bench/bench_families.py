@@ -1,0 +1,216 @@
+"""The expert families side by side: training and rendering samples/s, achieved FLOP/s as a
+ratio to the float32 matmul ceiling measured in the same run, and peak memory.
+
+For each registered family (dense, tensorf, hash, ...) it builds the field with its default
+constructor arguments (what ``moenerf fit --expert NAME`` trains), or with the kwargs of
+``conf/expert/NAME.yaml`` (``--source conf``: the smallest expert of a mixture), optionally
+rescaled with the family's own ``scale_capacity`` to the parameter count of one family
+(``--match dense``).  Then, on one batch of rays x samples spread along camera rays through a
+box like the built-in scenes' (as the renderer would sample them, before any skipping):
+
+* train samples/s: ``field(x, d)`` + an MSE on colour and a density term + backward + one step
+  of the trainer's optimizer (``moenerf.train.build_optimizer``: Adam, fused where available);
+* render samples/s: ``field(x, d)`` under ``torch.no_grad()``;
+* GFLOP/s from ``flops_per_point()["forward"]`` x samples/s (x3 for training: forward plus
+  a backward of about twice the forward), and its ratio to the matmul ceiling;
+* peak RSS: each family runs in its own process, so the figure is that family's alone.
+
+Timings are the median of ``--repeats`` runs after a warm-up.  On a machine shared with
+other work the medians still move by tens of percent from run to run; compare families
+within one run, and read the ceiling ratio (measured in the same run) rather than raw rates.
+
+    .venv/bin/python bench/bench_families.py                       # 4096 rays x 64 samples, 2 threads
+    .venv/bin/python bench/bench_families.py --source conf --match dense
+    .venv/bin/python bench/bench_families.py --rays 1024 --families tensorf,hash --repeats 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _common import matmul_ceiling_gflops, peak_rss_mib, print_table  # noqa: E402
+
+# The built-in diffuse scene's box (a non-cubic one, like most scenes).
+AABB = [[-1.05, -1.05, -0.65], [1.05, 1.05, 0.49]]
+
+
+def conf_kwargs(family: str) -> dict:
+    import yaml
+
+    path = Path(__file__).resolve().parents[1] / "conf" / "expert" / f"{family}.yaml"
+    if not path.is_file():
+        return {}
+    return dict((yaml.safe_load(path.read_text()) or {}).get("kwargs") or {})
+
+
+def field_kwargs(family: str, source: str) -> dict:
+    kwargs = conf_kwargs(family) if source == "conf" else {}
+    return {"aabb": AABB, **kwargs}
+
+
+def build(family: str, kwargs: dict):
+    from moenerf.fields import build_field
+
+    return build_field(family, **kwargs)
+
+
+def matched_kwargs(family: str, kwargs: dict, target_params: int) -> dict:
+    """Rescale ``kwargs`` with the family's scale_capacity until its parameter count is near the target."""
+    from moenerf.fields import families
+
+    cls = families()[family]
+    for _ in range(3):
+        params = build(family, kwargs).num_parameters()
+        if abs(params - target_params) <= 0.05 * target_params:
+            break
+        try:
+            kwargs = cls.scale_capacity(dict(kwargs), target_params / params)
+        except NotImplementedError:
+            break
+    return kwargs
+
+
+def ray_samples(rays: int, samples: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points spread evenly along rays from cameras on a sphere (radius 4) that look at the box,
+    ray-major like the renderer's packed samples: x, d [rays * samples, 3]."""
+    from moenerf.cameras import ray_aabb_intersect
+
+    g = torch.Generator().manual_seed(seed)
+    aabb = torch.tensor(AABB)
+    cam = torch.nn.functional.normalize(torch.randn(rays, 3, generator=g), dim=-1) * 4.0
+    target = aabb[0] + torch.rand(rays, 3, generator=g) * (aabb[1] - aabb[0])
+    d = torch.nn.functional.normalize(target - cam, dim=-1)
+    t0, t1 = ray_aabb_intersect(cam, d, aabb)
+    s = (torch.arange(samples, dtype=torch.float32) + torch.rand(rays, 1, generator=g)) / samples  # [R, S]
+    t = t0[:, None] + (t1 - t0).clamp(min=0)[:, None] * s
+    x = (cam[:, None, :] + d[:, None, :] * t[..., None]).reshape(-1, 3)
+    x = torch.minimum(torch.maximum(x, aabb[0]), aabb[1])
+    return x.contiguous(), d[:, None, :].expand(rays, samples, 3).reshape(-1, 3).contiguous()
+
+
+def _median_seconds(fn, repeats: int) -> float:
+    fn()  # warm-up: allocator, caches, optimizer state
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def measure_family(family: str, kwargs: dict, rays: int, samples: int, repeats: int, threads: int) -> dict:
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    from moenerf.train import build_optimizer
+
+    field = build(family, kwargs)
+    x, d = ray_samples(rays, samples)
+    target = torch.rand(x.shape[0], 3, generator=torch.Generator().manual_seed(1))
+    optimizer = build_optimizer(field)
+    n = x.shape[0]
+
+    def train_step() -> None:
+        rgb, sigma = field(x, d)
+        loss = torch.mean((rgb - target) ** 2) + 1e-4 * sigma.mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    def render() -> None:
+        with torch.no_grad():
+            field(x, d)
+
+    def density() -> None:
+        with torch.no_grad():
+            field.density(x)
+
+    field.train()
+    t_train = _median_seconds(train_step, repeats)
+    field.eval()
+    t_render = _median_seconds(render, repeats)
+    t_density = _median_seconds(density, repeats)
+    fpp = field.flops_per_point()
+    return {
+        "family": family,
+        "params": field.num_parameters(),
+        "fwd FLOP/pt": int(fpp["forward"]),
+        "train samples/s": n / t_train,
+        "render samples/s": n / t_render,
+        "density samples/s": n / t_density,
+        "train GFLOP/s": 3 * fpp["forward"] * n / t_train / 1e9,
+        "render GFLOP/s": fpp["forward"] * n / t_render / 1e9,
+        "peak RSS MiB": peak_rss_mib(),
+        "resolution": str(field.resolution().get("voxel_grid")),
+    }
+
+
+def _child(queue, *args) -> None:
+    try:
+        queue.put(measure_family(*args))
+    except Exception as e:  # report, do not hang the parent
+        queue.put({"family": args[0], "error": f"{type(e).__name__}: {e}"})
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--families", default="dense,tensorf,hash", help="comma separated; missing ones are skipped")
+    p.add_argument("--source", choices=("defaults", "conf"), default="defaults",
+                   help="constructor defaults (moenerf fit) or conf/expert/NAME.yaml kwargs")
+    p.add_argument("--match", default="", help="rescale every family to this family's parameter count")
+    p.add_argument("--rays", type=int, default=4096)
+    p.add_argument("--samples", type=int, default=64)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args()
+
+    from moenerf.fields import families
+
+    known = families()
+    wanted = [f for f in args.families.split(",") if f]
+    missing = [f for f in wanted if f not in known]
+    if missing:
+        print(f"skipping families that are not registered: {', '.join(missing)}")
+    wanted = [f for f in wanted if f in known]
+    all_kwargs = {f: field_kwargs(f, args.source) for f in wanted}
+    if args.match:
+        if args.match not in known:
+            raise SystemExit(f"--match {args.match!r}: not a registered family")
+        target = build(args.match, field_kwargs(args.match, args.source)).num_parameters()
+        all_kwargs = {f: matched_kwargs(f, kw, target) for f, kw in all_kwargs.items()}
+
+    torch.set_num_threads(args.threads)
+    ceiling_before = matmul_ceiling_gflops()
+    ctx = mp.get_context("spawn")
+    rows = []
+    for family in wanted:
+        queue = ctx.Queue()
+        proc = ctx.Process(target=_child, args=(queue, family, all_kwargs[family], args.rays, args.samples, args.repeats, args.threads))
+        proc.start()
+        rows.append(queue.get())
+        proc.join()
+    ceiling = max(ceiling_before, matmul_ceiling_gflops())
+    for r in rows:
+        if "error" not in r:
+            r["train / ceiling"] = r["train GFLOP/s"] / ceiling
+            r["render / ceiling"] = r["render GFLOP/s"] / ceiling
+    print(f"{args.rays} rays x {args.samples} samples = {args.rays * args.samples:,} points per batch, "
+          f"{args.threads} threads, kwargs from {args.source}{', matched to ' + args.match if args.match else ''}; "
+          f"float32 matmul ceiling {ceiling:.1f} GFLOP/s (best of before/after)")
+    print_table(rows, "families side by side (median of %d)" % args.repeats)
+    for family in wanted:
+        kw = {k: v for k, v in all_kwargs[family].items() if k != "aabb"}
+        print(f"  {family}: {kw or 'constructor defaults'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,342 @@
+"""An Instant-NGP-style expert: a multiresolution hash encoding and two tiny MLPs
+(Mueller et al., "Instant Neural Graphics Primitives", SIGGRAPH 2022), in pure PyTorch.
+
+Encoding: L levels with resolutions N_l = floor(N_min * b^l), b = exp((ln N_max - ln N_min)/(L-1)),
+on the longest box axis (the other axes get proportionally fewer cells so voxels are cubic
+in world units).  Each level has a table of at most 2^T entries of F features: a level whose
+(N_x+1)(N_y+1)(N_z+1) vertices fit in 2^T is indexed densely (one entry per vertex, and only
+that many entries), a larger one through the paper's spatial hash
+h(x) = (x_1 * 1) xor (x_2 * 2654435761) xor (x_3 * 805459861) mod 2^T.  The 8 corners of each
+level are interpolated trilinearly; the level features are concatenated, [P, L*F].
+
+Field: a density MLP (L*F -> 64 -> 1 + geo_features) whose first output is log-density, and
+a colour MLP on [all 1 + geo_features outputs, SH(d) of degree 4] (32 -> 64 -> 64 -> 3, sigmoid),
+ngp_pl's layout.  Density activation: the truncated exponential, sigma = exp(min(s, 15)) with
+gradient exp(min(s, 15)) everywhere (ngp_pl clamps only the gradient; clamping the value too
+keeps sigma finite, 3.3e6 per world unit at most, which is opaque over any sampling step);
+``density_activation="softplus"`` is the alternative.  Points outside the box read zero
+features and have zero density.
+
+Learning rates (Instant-NGP, ngp_pl): 1e-2 for the tables and both MLPs, Adam eps 1e-15
+(the paper's; it keeps rarely-touched hash entries moving), weight decay 1e-6 on the MLPs.
+
+Capacity (how the M experts of a mixture scale): ``scale_capacity(kwargs, factor)`` adds
+round(log2 factor) to log2 of the table size T (the hashed levels, which hold nearly all
+parameters, grow by ~factor) and multiplies the finest resolution N_max by factor^(1/3), as a
+dense grid's per-axis resolution grows with its voxel budget; L, F and N_min stay.
+"Resolution" for this family is the finest level and the table size: ``resolution()`` gives
+``finest_level`` (cells per axis), ``finest_resolution`` and ``log2_table_size``, and
+``voxel_grid``, the grid that sets the sampling step: ``sampling_resolution`` cells on the
+longest axis, by default half the finest level's, so the renderer's default step of half a
+voxel is one finest cell.  (Instant-NGP marches at a fixed step of sqrt(3)/1024 of its unit
+cube against a finest level of 2048 cells, about 3.5 finest cells; sampling at half a finest
+cell, as for the grids, would cost 7x more samples for little gain.)
+
+Speed on the CPU: all levels and all 8 corners are computed in a handful of tensor ops in a
+level-major layout ([L, P, 8], so each level's gathers stay in one table region), gathered
+and weighed in one ``embedding_bag`` call and back-propagated by per-channel scatter-adds
+(see :func:`moenerf.fields.encoding.weighted_row_gather`); batches are processed in chunks of
+at most ``max_entries`` corner entries to bound the temporaries.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from moenerf import cost
+from moenerf.fields import register
+from moenerf.fields.base import Field
+from moenerf.fields.encoding import MLP, spherical_harmonics, spherical_harmonics_dim, weighted_row_gather
+
+HASH_PRIMES = (1, 2654435761, 805459861)
+_INSIDE_EPS = 1e-6
+TRUNC_EXP_MAX = 15.0
+
+
+def level_resolutions(levels: int, base_resolution: int, finest_resolution: int) -> list[int]:
+    """N_l = floor(N_min * b^l) with b = exp((ln N_max - ln N_min) / (L - 1))."""
+    if levels < 1 or base_resolution < 1 or finest_resolution < base_resolution:
+        raise ValueError(
+            f"hash levels need L >= 1 and 1 <= N_min <= N_max, got L={levels}, N_min={base_resolution}, N_max={finest_resolution}"
+        )
+    if levels == 1:
+        return [int(base_resolution)]
+    b = math.exp((math.log(finest_resolution) - math.log(base_resolution)) / (levels - 1))
+    # the small epsilon keeps floor() from dropping N_max to N_max - 1 through rounding
+    return [int(math.floor(base_resolution * b**l + 1e-9)) for l in range(levels)]
+
+
+class HashEncoding(nn.Module):
+    """Multiresolution hash encoding over [-1, 1]^3: xn [P, 3] -> [P, L*F] (level 0's F first).
+
+    ``axis_scale`` (each <= 1) shrinks the cell count of an axis relative to the longest one,
+    for boxes that are not cubes.  Points outside the box read zeros.  Table layout: one
+    [rows, F] parameter, the hashed levels first (each exactly 2^T rows, so their offsets are
+    multiples of 2^T), then the dense levels with one row per vertex.
+    """
+
+    def __init__(
+        self,
+        levels: int = 16,
+        features_per_level: int = 2,
+        log2_table_size: int = 19,
+        base_resolution: int = 16,
+        finest_resolution: int = 512,
+        axis_scale: tuple[float, float, float] | list[float] = (1.0, 1.0, 1.0),
+        init_range: float = 1e-4,
+        max_entries: int = 1 << 23,
+    ) -> None:
+        super().__init__()
+        if not 1 <= log2_table_size <= 30:
+            raise ValueError(f"log2_table_size must be in 1..30, got {log2_table_size}")
+        if features_per_level < 1:
+            raise ValueError(f"features_per_level must be >= 1, got {features_per_level}")
+        scale = [float(s) for s in axis_scale]
+        if len(scale) != 3 or not all(0 < s <= 1 for s in scale):
+            raise ValueError(f"axis_scale must be three numbers in (0, 1], got {list(axis_scale)}")
+        self.levels, self.features_per_level = int(levels), int(features_per_level)
+        self.log2_table_size = int(log2_table_size)
+        self.base_resolution, self.finest_resolution = int(base_resolution), int(finest_resolution)
+        self.max_entries = int(max_entries)
+        self.out_dim = self.levels * self.features_per_level
+        table = 1 << self.log2_table_size
+        self.level_res = [
+            [max(1, int(round(n * s))) for s in scale]
+            for n in level_resolutions(self.levels, self.base_resolution, self.finest_resolution)
+        ]
+        vertices = [(r[0] + 1) * (r[1] + 1) * (r[2] + 1) for r in self.level_res]
+        self.dense_levels = [v <= table for v in vertices]
+        # Hashed levels first, so hashed offsets are multiples of 2^T: adding the offset is then
+        # an OR of high bits and commutes with the xor of the hash.
+        rows, offsets = 0, [0] * self.levels
+        for lvl in [l for l in range(self.levels) if not self.dense_levels[l]] + [l for l in range(self.levels) if self.dense_levels[l]]:
+            offsets[lvl] = rows
+            rows += vertices[lvl] if self.dense_levels[lvl] else table
+        self.level_offsets = offsets
+        self.table_rows = rows
+        self.table = nn.Parameter(torch.empty(rows, self.features_per_level).uniform_(-init_range, init_range))
+        # the levels must be ordered dense-then-hashed for the two-slice index computation
+        self.num_dense = sum(self.dense_levels)
+        if any(self.dense_levels[self.num_dense :]) or not all(self.dense_levels[: self.num_dense]):
+            raise ValueError("hash levels must grow: a dense level after a hashed one")
+        self._consts: dict[tuple, tuple[Tensor, ...]] = {}
+
+    # ---- constants per device/dtype ------------------------------------------------------------
+    def _constants(self, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, ...]:
+        key = (device, dtype)
+        if key not in self._consts:
+            res = torch.tensor(self.level_res, dtype=dtype, device=device)  # [L, 3]
+            mult = []
+            for lvl, r in enumerate(self.level_res):
+                if self.dense_levels[lvl]:
+                    mult.append([1, r[0] + 1, (r[0] + 1) * (r[1] + 1)])
+                else:
+                    mult.append(list(HASH_PRIMES))
+            mult = torch.tensor(mult, dtype=torch.long, device=device)  # [L, 3]
+            offsets = torch.tensor(self.level_offsets, dtype=torch.long, device=device)  # [L]
+            self._consts[key] = (res, mult, offsets)
+        return self._consts[key]
+
+    # ---- the encoding --------------------------------------------------------------------------
+    def corners(self, xn: Tensor) -> tuple[Tensor, Tensor]:
+        """Level-major stencils: idx [L*P, 8] (int32 rows of the table) and trilinear weights
+        [L*P, 8] (zero outside the box).  Corner c = 4i + 2j + k is the vertex (x+i, y+j, z+k).
+
+        Everything is computed with the points on the innermost axis ([L, ..., P]) so each
+        op is one vectorised pass, then turned point-major with one transpose at the end:
+        broadcasting over a trailing axis of size 2 is many times slower on the CPU."""
+        dtype = self.table.dtype
+        res, mult, offsets = self._constants(xn.device, dtype)
+        p_count, L, nd = xn.shape[0], self.levels, self.num_dense
+        xn = xn.to(dtype)
+        inside = (xn.abs() <= 1.0 + _INSIDE_EPS).all(dim=-1).to(dtype)
+        u = (xn.clamp(-1.0, 1.0).t().contiguous() + 1.0) * 0.5  # [3, P] in [0, 1]
+        pos = u[None] * res[:, :, None]  # [L, 3, P] in cell units
+        base = torch.minimum(pos.floor(), res[:, :, None] - 1.0)  # u = 1 falls in the last cell
+        frac = pos - base
+        code = base.to(torch.long).mul_(mult[:, :, None])  # [L, 3, P]: the lower vertex's term
+        code = torch.stack([code, code + mult[:, :, None]], dim=2)  # [L, 3, 2, P]
+        code[nd:] &= (1 << self.log2_table_size) - 1
+        code[:, 0] += offsets[:, None, None]  # the x term carries the level offset (see __init__)
+        code = code.to(torch.int32)
+        cx, cy, cz = code[:, 0], code[:, 1], code[:, 2]  # [L, 2, P]
+        idx = torch.empty(L, 2, 2, 2, p_count, dtype=torch.int32, device=xn.device)
+        if nd:
+            torch.add((cx[:nd, :, None] + cy[:nd, None, :])[:, :, :, None], cz[:nd, None, None], out=idx[:nd])
+        if nd < L:
+            torch.bitwise_xor((cx[nd:, :, None] ^ cy[nd:, None, :])[:, :, :, None], cz[nd:, None, None], out=idx[nd:])
+        frac[:, 1] *= inside  # the outside mask rides on one axis' weights
+        one = torch.stack([torch.ones_like(frac[:, 0]), inside.expand_as(frac[:, 1]), torch.ones_like(frac[:, 2])], 1)
+        wf = torch.stack([one - frac, frac], dim=2)  # [L, 3, 2, P]
+        w = (wf[:, 0, :, None] * wf[:, 1, None, :])[:, :, :, None] * wf[:, 2, None, None]  # [L, 2, 2, 2, P]
+        idx = idx.view(L, 8, p_count).transpose(1, 2).reshape(L * p_count, 8)
+        w = w.view(L, 8, p_count).transpose(1, 2).reshape(L * p_count, 8)
+        return idx, w
+
+    def _encode(self, xn: Tensor) -> Tensor:
+        p_count = xn.shape[0]
+        idx, w = self.corners(xn)
+        (feat,) = weighted_row_gather(idx, w, self.table)  # [L*P, F], level-major
+        return feat.view(self.levels, p_count, self.features_per_level).transpose(0, 1).reshape(p_count, self.out_dim)
+
+    def forward(self, xn: Tensor) -> Tensor:
+        """xn: [P, 3] in [-1, 1] -> [P, L*F]."""
+        p_count = xn.shape[0]
+        if p_count == 0:
+            return self.table.new_zeros(0, self.out_dim)
+        chunk = max(1, self.max_entries // (8 * self.levels))
+        if p_count <= chunk:
+            return self._encode(xn)
+        return torch.cat([self._encode(xn[s : s + chunk]) for s in range(0, p_count, chunk)])
+
+    def flops_per_point(self) -> int:
+        """Per level: trilinear interpolation of F features (2*8*F) plus the spatial hash of the
+        8 corners (8*3*2), counted for every level as the convention says (dense levels' index
+        arithmetic costs about the same)."""
+        return self.levels * (cost.trilinear_flops(self.features_per_level) + cost.HASH_FLOPS_PER_LEVEL_OVERHEAD)
+
+
+class _TruncExp(torch.autograd.Function):
+    """sigma = exp(min(s, 15)); d sigma / d s = exp(min(s, 15)) (never zero, never inf)."""
+
+    @staticmethod
+    def forward(ctx, s: Tensor) -> Tensor:
+        out = torch.exp(s.clamp(max=TRUNC_EXP_MAX))
+        ctx.save_for_backward(out)
+        return out
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> Tensor:
+        (out,) = ctx.saved_tensors
+        return g * out
+
+
+def trunc_exp(s: Tensor) -> Tensor:
+    return _TruncExp.apply(s)
+
+
+@register("hash")
+class HashGridField(Field):
+    """Instant-NGP-style field.  See the module docstring for the recipe and its sources."""
+
+    def __init__(
+        self,
+        aabb: list | Tensor,
+        levels: int = 16,
+        features_per_level: int = 2,
+        log2_table_size: int = 19,
+        base_resolution: int = 16,
+        finest_resolution: int = 512,
+        geo_features: int = 15,
+        density_hidden: int = 64,
+        color_hidden: int = 64,
+        color_layers: int = 2,
+        sh_degree: int = 4,
+        sampling_resolution: int | None = None,
+        density_activation: str = "trunc_exp",
+        lr_table: float = 1e-2,
+        lr_mlp: float = 1e-2,
+        weight_decay_mlp: float = 1e-6,
+        adam_eps: float = 1e-15,
+    ) -> None:
+        super().__init__(aabb)
+        if density_activation not in ("trunc_exp", "softplus"):
+            raise ValueError(f"hash: density_activation must be 'trunc_exp' or 'softplus', got {density_activation!r}")
+        self._init_kwargs = dict(
+            aabb=self.aabb.tolist(),
+            levels=int(levels),
+            features_per_level=int(features_per_level),
+            log2_table_size=int(log2_table_size),
+            base_resolution=int(base_resolution),
+            finest_resolution=int(finest_resolution),
+            geo_features=int(geo_features),
+            density_hidden=int(density_hidden),
+            color_hidden=int(color_hidden),
+            color_layers=int(color_layers),
+            sh_degree=int(sh_degree),
+            sampling_resolution=None if sampling_resolution is None else int(sampling_resolution),
+            density_activation=str(density_activation),
+            lr_table=float(lr_table),
+            lr_mlp=float(lr_mlp),
+            weight_decay_mlp=float(weight_decay_mlp),
+            adam_eps=float(adam_eps),
+        )
+        self.density_activation = density_activation
+        self.sh_degree = int(sh_degree)
+        self.lr_table, self.lr_mlp = float(lr_table), float(lr_mlp)
+        self.weight_decay_mlp, self.adam_eps = float(weight_decay_mlp), float(adam_eps)
+        extent = self.aabb[1] - self.aabb[0]
+        if (extent <= 0).any():
+            raise ValueError(f"hash: the box must have positive extent, got {self.aabb.tolist()}")
+        axis_scale = (extent / extent.max()).tolist()
+        if sampling_resolution is None:
+            sampling_resolution = max(1, int(finest_resolution) // 2)
+        if sampling_resolution < 1:
+            raise ValueError(f"hash: sampling_resolution must be >= 1, got {sampling_resolution}")
+        self.sampling_grid = [max(1, int(round(sampling_resolution * s))) for s in axis_scale]
+        self.encoding = HashEncoding(levels, features_per_level, log2_table_size, base_resolution, finest_resolution, axis_scale)
+        self.density_net = MLP([self.encoding.out_dim, density_hidden, 1 + geo_features])
+        self.color_net = MLP([1 + geo_features + spherical_harmonics_dim(sh_degree)] + [color_hidden] * color_layers + [3])
+
+    # ---- the field -----------------------------------------------------------------------------
+    def _density_and_geo(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        xn = self.normalize(x)
+        inside = (xn.abs() <= 1.0 + _INSIDE_EPS).all(dim=-1)
+        h = self.density_net(self.encoding(xn))
+        raw = h[:, 0]
+        sigma = trunc_exp(raw) if self.density_activation == "trunc_exp" else F.softplus(raw)
+        return torch.where(inside, sigma, torch.zeros_like(sigma)), h
+
+    def density(self, x: Tensor) -> Tensor:
+        cost.record(self.cost_name + ".density", x.shape[0], self.flops_per_point()["density"])
+        return self._density_and_geo(x)[0]
+
+    def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+        cost.record(self.cost_name + ".forward", x.shape[0], self.flops_per_point()["forward"])
+        sigma, h = self._density_and_geo(x)
+        sh = spherical_harmonics(d.to(h.dtype), self.sh_degree)
+        rgb = torch.sigmoid(self.color_net(torch.cat([h, sh], dim=-1)))
+        return rgb, sigma
+
+    # ---- accounting ----------------------------------------------------------------------------
+    def resolution(self) -> dict[str, Any]:
+        return {
+            "voxel_grid": list(self.sampling_grid),
+            "finest_level": list(self.encoding.level_res[-1]),
+            "finest_resolution": self.encoding.finest_resolution,
+            "base_resolution": self.encoding.base_resolution,
+            "levels": self.encoding.levels,
+            "log2_table_size": self.encoding.log2_table_size,
+            "dense_levels": int(self.encoding.num_dense),
+        }
+
+    def flops_per_point(self) -> dict[str, float]:
+        density = self.encoding.flops_per_point() + cost.mlp_flops(self.density_net.widths)
+        return {"forward": float(density + cost.mlp_flops(self.color_net.widths)), "density": float(density)}
+
+    def param_groups(self) -> list[dict[str, Any]]:
+        mlp = list(self.density_net.parameters()) + list(self.color_net.parameters())
+        return [
+            {"name": "hash_table", "params": [self.encoding.table], "lr": self.lr_table, "eps": self.adam_eps},
+            {"name": "mlp", "params": mlp, "lr": self.lr_mlp, "eps": self.adam_eps, "weight_decay": self.weight_decay_mlp},
+        ]
+
+    @classmethod
+    def scale_capacity(cls, kwargs: dict[str, Any], factor: float) -> dict[str, Any]:
+        """About ``factor`` x the parameters: T += round(log2 factor), N_max *= factor^(1/3)."""
+        if factor <= 0:
+            raise ValueError(f"hash: capacity factor must be positive, got {factor}")
+        out = dict(kwargs)
+        t = int(kwargs.get("log2_table_size", 19)) + int(round(math.log2(factor)))
+        out["log2_table_size"] = max(1, min(30, t))
+        n_min = int(kwargs.get("base_resolution", 16))
+        grow = factor ** (1.0 / 3.0)
+        out["finest_resolution"] = max(n_min, int(round(int(kwargs.get("finest_resolution", 512)) * grow)))
+        if kwargs.get("sampling_resolution") is not None:
+            out["sampling_resolution"] = max(1, int(round(int(kwargs["sampling_resolution"]) * grow)))
+        return out

@@ -1,0 +1,438 @@
+"""A TensoRF expert: the vector-matrix (VM) decomposition (Chen et al., "TensoRF", ECCV 2022).
+
+Density and appearance are each a sum of three plane x line factor pairs: for the
+axis pairs (x,y), (x,z), (y,z) a C-channel plane over the pair times a C-channel
+line along the remaining axis (z, y, x).  Density sums every component; appearance
+concatenates the 3C products and projects them with a basis matrix to ``app_dim``
+features, decoded to view-dependent colour by TensoRF's default "MLP_Fea" decoder
+(an MLP on [features, PE(features), view, PE(view)]).
+
+Choices, and where they come from:
+
+* density: sigma = distance_scale * softplus(f + density_shift), TensoRF's
+  ``fea2denseAct="softplus"`` with its ``distance_scale`` 25 folded into sigma so that
+  it is in physical units (per world unit) like every other field.  The shift is
+  TensoRF's -10 only when asked for (``density_shift=-10``): by default it is set, as
+  DVGO sets its own, so that zero factors give ``alpha_init`` (1e-2) over one final
+  voxel.  TensoRF evaluates density at every sample, but our renderer drops samples
+  whose alpha is <= 1e-4 *before* the forward pass, and -10 starts at an alpha of about
+  1e-5 per step: every sample would be skipped and nothing would train;
+* resolution from a voxel budget ``num_voxels`` (cubic voxels over the box, as the
+  dense expert), optionally grown from ``num_voxels_init`` at ``upsample_steps``
+  with TensoRF's log-spaced voxel counts; factors are resampled bilinearly
+  (planes) and linearly (lines) with aligned corners;
+* init: factors ~ N(0, init_scale^2), init_scale 0.1; learning rates: factors
+  0.02, basis matrix and MLP 1e-3 (TensoRF's ``lr_init`` / ``lr_basis``);
+* optional L1 on the density factors (TensoRF's ``density_L1``; weight
+  ``l1_weight``, off by default);
+* points outside the box read zero factors and have zero density.
+
+Capacity: :meth:`TensoRFField.scale_capacity` scales the *parameters* by a
+factor (what the mixture asks for).  A VM's parameters grow as the plane area,
+i.e. as ``num_voxels ** (2/3)``, so the voxel budget grows by about
+``factor ** 1.5``; the budget is solved for exactly from the parameter count.
+
+Speed on the CPU: the plane/line lookups are not ``grid_sample`` calls but one
+fused gather-and-weigh (``embedding_bag``) per factor table over all three
+planes at once, on channels-last tables, with the corner indices and weights
+computed once and shared by density and appearance (see
+:func:`moenerf.fields.encoding.weighted_row_gather`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from moenerf import cost
+from moenerf.fields import register
+from moenerf.fields.base import Field
+from moenerf.fields.dense_grid import grid_shape_for_budget
+from moenerf.fields.encoding import MLP, positional_encoding, positional_encoding_dim, weighted_row_gather
+
+# Plane i spans axes PLANE_AXES[i] = (width axis, height axis); its line runs along LINE_AXES[i].
+PLANE_AXES = ((0, 1), (0, 2), (1, 2))
+LINE_AXES = (2, 1, 0)
+# A point is inside the box when |xn| <= 1 up to this slack (rounding of the normalisation).
+_INSIDE_EPS = 1e-6
+
+
+class VMCorners:
+    """Shared interpolation stencils for every VM table of one resolution.
+
+    plane_idx / plane_w: [3P, 4] rows into the flattened planes (plane-major: rows
+    [iP, (i+1)P) are plane i); line_idx / line_w: [3P, 2]; inside: [P] bool.
+    """
+
+    __slots__ = ("plane_idx", "plane_w", "line_idx", "line_w", "inside", "num_points")
+
+    def __init__(self, plane_idx, plane_w, line_idx, line_w, inside, num_points):
+        self.plane_idx, self.plane_w = plane_idx, plane_w
+        self.line_idx, self.line_w = line_idx, line_w
+        self.inside, self.num_points = inside, num_points
+
+
+class VMEncoding(nn.Module):
+    """TensoRF's VM factors over [-1, 1]^3: xn [P, 3] -> [P, 3C] (the three plane x line products).
+
+    Values sit on grid vertices with aligned corners (xn = -1 and 1 are the first and last
+    vertex, as ``grid_sample(align_corners=True)``).  Points outside the box read zeros.
+    Tables are channels-last: ``planes`` [sum_i n_a(i) n_b(i), C], ``lines`` [sum_i n_l(i), C].
+    """
+
+    def __init__(self, resolution: list[int] | tuple[int, int, int], channels: int, init_scale: float = 0.1) -> None:
+        super().__init__()
+        self.resolution = _check_resolution(resolution)
+        self.channels = int(channels)
+        if self.channels < 1:
+            raise ValueError(f"VMEncoding needs at least one channel, got {channels}")
+        self.out_dim = 3 * self.channels
+        self.planes = nn.Parameter(init_scale * torch.randn(self._plane_rows(self.resolution), self.channels))
+        self.lines = nn.Parameter(init_scale * torch.randn(self._line_rows(self.resolution), self.channels))
+
+    # ---- layout --------------------------------------------------------------------------------
+    @staticmethod
+    def _plane_sizes(res: list[int]) -> list[int]:
+        return [res[a] * res[b] for a, b in PLANE_AXES]
+
+    @staticmethod
+    def _line_sizes(res: list[int]) -> list[int]:
+        return [res[v] for v in LINE_AXES]
+
+    @classmethod
+    def _plane_rows(cls, res: list[int]) -> int:
+        return sum(cls._plane_sizes(res))
+
+    @classmethod
+    def _line_rows(cls, res: list[int]) -> int:
+        return sum(cls._line_sizes(res))
+
+    @staticmethod
+    def num_parameters_for(resolution: list[int], channels: int) -> int:
+        res = _check_resolution(resolution)
+        return channels * (VMEncoding._plane_rows(res) + VMEncoding._line_rows(res))
+
+    # ---- lookups -------------------------------------------------------------------------------
+    def corners(self, xn: Tensor) -> VMCorners:
+        """Corner indices and bilinear / linear weights of every plane and line, [P, 3] -> stencils."""
+        return vm_corners(xn, self.resolution, self.planes.dtype)
+
+    def lookup(self, c: VMCorners) -> Tensor:
+        """The per-pair products, [3, P, C] (pair i = plane i x line i)."""
+        return vm_products(c, self.planes, self.lines)
+
+    def forward(self, xn: Tensor) -> Tensor:
+        """xn: [P, 3] in [-1, 1] -> [P, 3C]: pair 0's C channels, then pair 1's, then pair 2's."""
+        prod = self.lookup(self.corners(xn))
+        return prod.permute(1, 0, 2).reshape(xn.shape[0], self.out_dim)
+
+    def flops_per_point(self) -> int:
+        """Three bilinear plane lookups, three linear line lookups and the 3C products."""
+        c = self.channels
+        return 3 * (cost.bilinear_flops(c) + cost.linear_flops(c) + c)
+
+    # ---- resolution ----------------------------------------------------------------------------
+    def plane_views(self) -> list[Tensor]:
+        """Each plane as [C, n_b, n_a] (a view, channels first)."""
+        out, start = [], 0
+        for (a, b), size in zip(PLANE_AXES, self._plane_sizes(self.resolution)):
+            block = self.planes[start : start + size]
+            out.append(block.t().reshape(self.channels, self.resolution[b], self.resolution[a]))
+            start += size
+        return out
+
+    def line_views(self) -> list[Tensor]:
+        """Each line as [C, n_l]."""
+        out, start = [], 0
+        for size in self._line_sizes(self.resolution):
+            out.append(self.lines[start : start + size].t())
+            start += size
+        return out
+
+    @torch.no_grad()
+    def resample(self, resolution: list[int] | tuple[int, int, int]) -> None:
+        """Resample the factors to a new resolution (TensoRF's upsampling), in place."""
+        new = _check_resolution(resolution)
+        planes = []
+        for (a, b), p in zip(PLANE_AXES, self.plane_views()):
+            q = F.interpolate(p[None], size=(new[b], new[a]), mode="bilinear", align_corners=True)[0]
+            planes.append(q.reshape(self.channels, -1).t())
+        lines = []
+        for v, line in zip(LINE_AXES, self.line_views()):
+            q = F.interpolate(line[None], size=new[v], mode="linear", align_corners=True)[0]
+            lines.append(q.t())
+        self.resolution = new
+        self.planes = nn.Parameter(torch.cat(planes).contiguous())
+        self.lines = nn.Parameter(torch.cat(lines).contiguous())
+
+    def l1(self) -> Tensor:
+        """TensoRF's density_L1: the sum over planes and lines of each one's mean |value|."""
+        total = self.planes.new_zeros(())
+        for part, sizes in ((self.planes, self._plane_sizes(self.resolution)), (self.lines, self._line_sizes(self.resolution))):
+            for block in torch.split(part, sizes):
+                total = total + block.abs().mean()
+        return total
+
+
+def _check_resolution(resolution) -> list[int]:
+    res = [int(r) for r in resolution]
+    if len(res) != 3 or min(res) < 2:
+        raise ValueError(f"a VM resolution is three sizes >= 2, got {list(resolution)}")
+    return res
+
+
+def vm_corners(xn: Tensor, resolution: list[int], dtype: torch.dtype = torch.float32) -> VMCorners:
+    """Stencils of the three planes and lines for points xn [P, 3] (see :class:`VMCorners`)."""
+    p_count = xn.shape[0]
+    device = xn.device
+    xn = xn.to(dtype)
+    inside = (xn.abs() <= 1.0 + _INSIDE_EPS).all(dim=-1)
+    res = torch.tensor(resolution, dtype=dtype, device=device)[:, None]
+    # axis-major [3, P] from here on: every later selection is a cheap row pick
+    pos = (xn.clamp(-1.0, 1.0).t().contiguous() + 1.0) * (0.5 * (res - 1.0))  # vertex units
+    base = torch.minimum(pos.floor(), res - 2.0)  # the last vertex interpolates from its left cell
+    frac = pos - base
+    base = base.to(torch.long)
+
+    sel = _axis_selectors(device)
+    plane_sizes = VMEncoding._plane_sizes(resolution)
+    width = torch.tensor([resolution[a] for a, _ in PLANE_AXES], device=device)[:, None]  # [3, 1]
+    offset = torch.tensor([0, plane_sizes[0], plane_sizes[0] + plane_sizes[1]], device=device)[:, None]
+    origin = base.index_select(0, sel["b"]) * width + base.index_select(0, sel["a"]) + offset  # [3, P]
+    step = torch.cat([torch.zeros_like(width), torch.ones_like(width), width, width + 1], dim=-1)[:, None, :]
+    plane_idx = (origin[..., None] + step).reshape(3 * p_count, 4)
+    fa = frac.index_select(0, sel["a"])[..., None]
+    fb = (frac.index_select(0, sel["b"]) * inside.to(dtype))[..., None]  # zero weights outside the box
+    gb = inside.to(dtype)[:, None] - fb
+    wa = torch.cat([1.0 - fa, fa], dim=-1)  # [3, P, 2]
+    plane_w = torch.cat([gb * wa, fb * wa], dim=-1).reshape(3 * p_count, 4)  # corners (b,a): 00, 01, 10, 11
+
+    line_sizes = VMEncoding._line_sizes(resolution)
+    line_off = torch.tensor([0, line_sizes[0], line_sizes[0] + line_sizes[1]], device=device)[:, None]
+    il = base.index_select(0, sel["l"]) + line_off  # [3, P]
+    line_idx = torch.stack([il, il + 1], dim=-1).reshape(3 * p_count, 2)
+    fl = frac.index_select(0, sel["l"])[..., None]
+    line_w = torch.cat([1.0 - fl, fl], dim=-1).reshape(3 * p_count, 2)
+    return VMCorners(plane_idx, plane_w, line_idx, line_w, inside, p_count)
+
+
+_SELECTORS: dict[torch.device, dict[str, Tensor]] = {}
+
+
+def _axis_selectors(device: torch.device) -> dict[str, Tensor]:
+    if device not in _SELECTORS:
+        _SELECTORS[device] = {
+            "a": torch.tensor([a for a, _ in PLANE_AXES], device=device),
+            "b": torch.tensor([b for _, b in PLANE_AXES], device=device),
+            "l": torch.tensor(LINE_AXES, device=device),
+        }
+    return _SELECTORS[device]
+
+
+def vm_products(c: VMCorners, *tables: Tensor) -> Tensor | tuple[Tensor, ...]:
+    """plane x line products [3, P, C] for (planes, lines) table pairs given flat:
+    ``vm_products(c, planes, lines)`` or ``vm_products(c, planes_a, lines_a, planes_b, lines_b)``
+    (the latter gathers both in one pass over the shared stencils and returns a tuple)."""
+    planes, lines = tables[0::2], tables[1::2]
+    pf = weighted_row_gather(c.plane_idx, c.plane_w, *planes)
+    lf = weighted_row_gather(c.line_idx, c.line_w, *lines)
+    out = tuple((p * l).view(3, c.num_points, p.shape[1]) for p, l in zip(pf, lf))
+    return out[0] if len(out) == 1 else out
+
+
+def voxel_schedule(num_voxels_init: int, num_voxels: int, num_stages: int) -> list[int]:
+    """TensoRF's voxel counts: log-spaced from init to final over ``num_stages`` upsamplings."""
+    if num_stages == 0:
+        return [int(num_voxels)]
+    lo, hi = math.log(num_voxels_init), math.log(num_voxels)
+    return [int(round(math.exp(lo + (hi - lo) * k / num_stages))) for k in range(num_stages + 1)]
+
+
+@register("tensorf")
+class TensoRFField(Field):
+    """TensoRF VM field.  See the module docstring for the recipe and its sources."""
+
+    def __init__(
+        self,
+        aabb: list | Tensor,
+        num_voxels: int = 128**3,
+        density_components: int = 16,
+        app_components: int = 48,
+        app_dim: int = 27,
+        mlp_hidden: int = 128,
+        feature_freqs: int = 2,
+        view_freqs: int = 2,
+        density_shift: float | None = None,
+        alpha_init: float = 1e-2,
+        distance_scale: float = 25.0,
+        init_scale: float = 0.1,
+        upsample_steps: list[int] | tuple[int, ...] = (),
+        num_voxels_init: int | None = None,
+        current_num_voxels: int | None = None,
+        l1_weight: float = 0.0,
+        lr_factors: float = 0.02,
+        lr_mlp: float = 1e-3,
+    ) -> None:
+        super().__init__(aabb)
+        upsample_steps = sorted(int(s) for s in upsample_steps)
+        if num_voxels_init is None:
+            # without a stated start, upsampling begins at a third of the final size per axis
+            num_voxels_init = num_voxels if not upsample_steps else max(8, int(num_voxels) // 27)
+        if current_num_voxels is None:
+            current_num_voxels = voxel_schedule(num_voxels_init, num_voxels, len(upsample_steps))[0]
+        for name, value in (("num_voxels", num_voxels), ("num_voxels_init", num_voxels_init), ("current_num_voxels", current_num_voxels)):
+            if int(value) < 8:
+                raise ValueError(f"tensorf: {name} must be at least 8, got {value}")
+        self._init_kwargs = dict(
+            aabb=self.aabb.tolist(),
+            num_voxels=int(num_voxels),
+            density_components=int(density_components),
+            app_components=int(app_components),
+            app_dim=int(app_dim),
+            mlp_hidden=int(mlp_hidden),
+            feature_freqs=int(feature_freqs),
+            view_freqs=int(view_freqs),
+            density_shift=None if density_shift is None else float(density_shift),
+            alpha_init=float(alpha_init),
+            distance_scale=float(distance_scale),
+            init_scale=float(init_scale),
+            upsample_steps=upsample_steps,
+            num_voxels_init=int(num_voxels_init),
+            current_num_voxels=int(current_num_voxels),
+            l1_weight=float(l1_weight),
+            lr_factors=float(lr_factors),
+            lr_mlp=float(lr_mlp),
+        )
+        self.num_voxels = int(num_voxels)
+        self.upsample_steps = upsample_steps
+        self.voxel_counts = voxel_schedule(int(num_voxels_init), self.num_voxels, len(upsample_steps))
+        self.distance_scale = float(distance_scale)
+        final_shape = grid_shape_for_budget(self.aabb, self.num_voxels)
+        self.voxel_size = float(((self.aabb[1] - self.aabb[0]) / torch.tensor(final_shape)).mean())
+        if density_shift is None:
+            if not 0.0 < alpha_init < 1.0:
+                raise ValueError(f"tensorf: alpha_init must be in (0, 1), got {alpha_init}")
+            # zero factors give sigma0 with alpha_init over one final voxel: -log(1 - a) = sigma0 * voxel
+            sigma0 = -math.log1p(-alpha_init) / self.voxel_size
+            density_shift = math.log(math.expm1(sigma0 / self.distance_scale))
+        self.density_shift = float(density_shift)
+        self.feature_freqs, self.view_freqs = int(feature_freqs), int(view_freqs)
+        self.l1_weight, self.lr_factors, self.lr_mlp = float(l1_weight), float(lr_factors), float(lr_mlp)
+
+        shape = grid_shape_for_budget(self.aabb, int(current_num_voxels))
+        self.density_vm = VMEncoding(shape, density_components, init_scale)
+        self.app_vm = VMEncoding(shape, app_components, init_scale)
+        self.basis = nn.Linear(self.app_vm.out_dim, app_dim, bias=False)
+        mlp_in = positional_encoding_dim(app_dim, feature_freqs) + positional_encoding_dim(3, view_freqs)
+        self.rgbnet = MLP([mlp_in, mlp_hidden, mlp_hidden, 3])
+        with torch.no_grad():
+            self.rgbnet[-1].bias.zero_()
+
+    # ---- the field -----------------------------------------------------------------------------
+    def _sigma(self, feature: Tensor, inside: Tensor) -> Tensor:
+        sigma = self.distance_scale * F.softplus(feature + self.density_shift)
+        return torch.where(inside, sigma, torch.zeros_like(sigma))
+
+    def density(self, x: Tensor) -> Tensor:
+        cost.record(self.cost_name + ".density", x.shape[0], self.flops_per_point()["density"])
+        c = self.density_vm.corners(self.normalize(x))
+        feature = self.density_vm.lookup(c).sum(dim=(0, 2))
+        return self._sigma(feature, c.inside)
+
+    def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+        cost.record(self.cost_name + ".forward", x.shape[0], self.flops_per_point()["forward"])
+        c = self.density_vm.corners(self.normalize(x))
+        dens, app = vm_products(c, self.density_vm.planes, self.density_vm.lines, self.app_vm.planes, self.app_vm.lines)
+        sigma = self._sigma(dens.sum(dim=(0, 2)), c.inside)
+        # basis(concat_i app_i) == sum_i app_i @ B_i^T: a batched matmul, no [P, 3C] copy
+        b = self.basis.weight.view(self.basis.out_features, 3, -1).permute(1, 2, 0)  # [3, C, app_dim]
+        feat = torch.bmm(app, b).sum(0)
+        d = d.to(feat.dtype)
+        h = torch.cat([positional_encoding(feat, self.feature_freqs), positional_encoding(d, self.view_freqs)], dim=-1)
+        rgb = torch.sigmoid(self.rgbnet(h))
+        return rgb, sigma
+
+    # ---- accounting ----------------------------------------------------------------------------
+    def resolution(self) -> dict[str, Any]:
+        return {
+            "voxel_grid": list(self.density_vm.resolution),
+            "final_voxel_grid": grid_shape_for_budget(self.aabb, self.num_voxels),
+            "num_voxels": self.num_voxels,
+            "density_components": self.density_vm.channels,
+            "app_components": self.app_vm.channels,
+        }
+
+    def flops_per_point(self) -> dict[str, float]:
+        density = self.density_vm.flops_per_point() + self.density_vm.out_dim  # + the sum over components
+        forward = (
+            density
+            + self.app_vm.flops_per_point()
+            + 2 * self.basis.in_features * self.basis.out_features
+            + cost.mlp_flops(self.rgbnet.widths)
+        )
+        return {"forward": float(forward), "density": float(density)}
+
+    def param_groups(self) -> list[dict[str, Any]]:
+        return [
+            {"name": "density_factors", "params": [self.density_vm.planes, self.density_vm.lines], "lr": self.lr_factors},
+            {"name": "app_factors", "params": [self.app_vm.planes, self.app_vm.lines], "lr": self.lr_factors},
+            {"name": "basis", "params": [self.basis.weight], "lr": self.lr_mlp},
+            {"name": "rgbnet", "params": list(self.rgbnet.parameters()), "lr": self.lr_mlp},
+        ]
+
+    def regularization(self) -> dict[str, Tensor]:
+        if self.l1_weight <= 0:
+            return {}
+        return {"l1_density": self.l1_weight * self.density_vm.l1()}
+
+    def update_schedule(self, step: int) -> bool:
+        if step not in self.upsample_steps:
+            return False
+        current = self.voxel_counts[self.upsample_steps.index(step) + 1]
+        if current == self._init_kwargs["current_num_voxels"]:
+            return False  # resumed past this upsampling already
+        shape = grid_shape_for_budget(self.aabb, current)
+        self.density_vm.resample(shape)
+        self.app_vm.resample(shape)
+        self._init_kwargs["current_num_voxels"] = int(current)
+        return True
+
+    @classmethod
+    def scale_capacity(cls, kwargs: dict[str, Any], factor: float) -> dict[str, Any]:
+        """A field with about ``factor`` x the parameters: the final voxel budget solved for from
+        the parameter count (factors grow as num_voxels^(2/3), so roughly factor^1.5 voxels);
+        an upsampling schedule keeps its initial-to-final ratio."""
+        if factor <= 0:
+            raise ValueError(f"tensorf: capacity factor must be positive, got {factor}")
+        out = dict(kwargs)
+        out.pop("current_num_voxels", None)
+        base_voxels = int(kwargs.get("num_voxels", 128**3))
+        target = factor * _parameter_count(kwargs, base_voxels)
+        lo, hi = 8.0, max(16.0, base_voxels * max(factor, 1.0) ** 1.5 * 4)
+        for _ in range(60):  # bisection on log(num_voxels); parameters grow monotonically
+            mid = math.sqrt(lo * hi)
+            if _parameter_count(kwargs, int(round(mid))) < target:
+                lo = mid
+            else:
+                hi = mid
+        out["num_voxels"] = int(round(hi))
+        if kwargs.get("num_voxels_init") is not None:
+            out["num_voxels_init"] = max(8, int(round(kwargs["num_voxels_init"] * out["num_voxels"] / base_voxels)))
+        return out
+
+
+def _parameter_count(kwargs: dict[str, Any], num_voxels: int) -> int:
+    """Parameters of a TensoRF field with these kwargs at a final budget of ``num_voxels``."""
+    aabb = torch.as_tensor(kwargs["aabb"], dtype=torch.float32).reshape(2, 3)
+    shape = grid_shape_for_budget(aabb, max(8, num_voxels))
+    dc, ac = int(kwargs.get("density_components", 16)), int(kwargs.get("app_components", 48))
+    app_dim, hidden = int(kwargs.get("app_dim", 27)), int(kwargs.get("mlp_hidden", 128))
+    mlp_in = positional_encoding_dim(app_dim, int(kwargs.get("feature_freqs", 2))) + positional_encoding_dim(
+        3, int(kwargs.get("view_freqs", 2))
+    )
+    mlp = mlp_in * hidden + hidden + hidden * hidden + hidden + hidden * 3 + 3
+    return VMEncoding.num_parameters_for(shape, dc) + VMEncoding.num_parameters_for(shape, ac) + 3 * ac * app_dim + mlp
