@@ -1,0 +1,12 @@
+# The mixture (moenerf/moe): one finetune per k in top_k, plus the ensemble (k=M, G_i=1/M).
+# null options keep moenerf.moe.MoEConfig's defaults (the paper's formulation).
+num_experts: 3
+top_k: [1, 2]
+ensemble: true
+lambda_aux: 1.0e-3
+weights: null
+normalizer: null
+combine: null
+renormalize: null
+gate: {}
+filter: {}

@@ -1,0 +1,250 @@
+"""The stage graph: which stages a pipeline config asks for, what each depends on, and its key.
+
+Pure (no torch, no mlflow): the API process builds plans to show and dispatch them.
+
+Stages of one pipeline (M experts, k values K)::
+
+    scene                          simulate the scene (or point at the dataset folder)
+    pretrain/expert{i}, i < M      expert i alone, capacity factor f_i
+    finetune/top{k}, k in K        gate + experts jointly, top-k routing
+    finetune/ensemble              all experts jointly, G_i = 1/M
+    baseline/extended              expert M-1 keeps training for finetune.steps more steps
+    evaluate/{model}               every model above (experts optional)
+    report                         the table, the plots, the cost of each dB
+
+A stage's **key** is the SHA-256 of its kind, its resolved config, its inputs' keys (in
+order) and the code version; two stages with the same key compute the same thing, so the
+cache serves one for the other.  The pretrain config holds only that expert's own settings
+(family, kwargs, its capacity factor, training) -- never M or lambda -- so a lambda sweep
+pretrains each expert once and M=3 reuses the first three experts of M=5.
+
+**Code version** (:func:`code_version`): ``moenerf.__version__`` plus a hash of the source
+files that decide what a stage computes (``moenerf/**/*.py`` and ``pipelines/stages.py``).
+Reports and tracking code are not part of it, so editing them does not retrain anything.
+``MOENERF_CODE_VERSION`` overrides it (e.g. a deployment that pins one image tag).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import re
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+KEY_SOURCES = ("moenerf/**/*.py", "pipelines/stages.py")
+SCENE, REPORT = "scene", "report"
+BASELINE = "baseline/extended"
+
+
+@dataclass
+class StageSpec:
+    """One stage, serialisable.  ``config`` is what the stage computes from (hashed);
+    ``runtime`` holds settings that do not change its result (progress bars, threads)."""
+
+    name: str
+    kind: str
+    config: dict[str, Any]
+    deps: list[str]
+    key: str
+    runtime: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "StageSpec":
+        return cls(name=d["name"], kind=d["kind"], config=dict(d["config"]), deps=list(d["deps"]), key=d["key"],
+                   runtime=dict(d.get("runtime") or {}))
+
+
+@dataclass
+class Plan:
+    """Stages in dependency order (each stage after all of its deps)."""
+
+    stages: list[StageSpec]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def stage(self, name: str) -> StageSpec:
+        for s in self.stages:
+            if s.name == name:
+                return s
+        raise KeyError(f"plan has no stage {name!r}")
+
+    @property
+    def names(self) -> list[str]:
+        return [s.name for s in self.stages]
+
+    @property
+    def key(self) -> str:
+        """The pipeline's key: a hash of its stages' keys."""
+        return _sha({"stages": [s.key for s in self.stages]})
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"stages": [s.to_dict() for s in self.stages], "meta": dict(self.meta), "key": self.key}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Plan":
+        return cls(stages=[StageSpec.from_dict(s) for s in d["stages"]], meta=dict(d.get("meta") or {}))
+
+    def levels(self) -> list[list[str]]:
+        """Stages grouped in waves whose members depend only on earlier waves (what a
+        distributed runner can execute in parallel, e.g. the M pretrainings)."""
+        depth: dict[str, int] = {}
+        for s in self.stages:
+            depth[s.name] = 1 + max((depth[d] for d in s.deps), default=-1)
+        waves: list[list[str]] = [[] for _ in range(max(depth.values(), default=-1) + 1)]
+        for s in self.stages:
+            waves[depth[s.name]].append(s.name)
+        return waves
+
+
+# ---- keys -------------------------------------------------------------------------------------------
+def _sha(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()).hexdigest()
+
+
+@functools.lru_cache(maxsize=None)
+def _source_hash(root: str) -> str:
+    h = hashlib.sha256()
+    base = Path(root)
+    files = sorted({p for pattern in KEY_SOURCES for p in base.glob(pattern) if p.is_file()})
+    for p in files:
+        h.update(p.relative_to(base).as_posix().encode())
+        h.update(b"\0")
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _package_version() -> str:
+    text = (ROOT / "moenerf" / "__init__.py").read_text(errors="replace") if (ROOT / "moenerf" / "__init__.py").is_file() else ""
+    m = re.search(r"""__version__\s*=\s*["']([^"']+)["']""", text)
+    return m.group(1) if m else "0"
+
+
+def code_version() -> str:
+    """``<moenerf version>+<hash of the stage-relevant sources>`` (see the module docstring)."""
+    pinned = os.environ.get("MOENERF_CODE_VERSION")
+    if pinned:
+        return pinned
+    return f"{_package_version()}+{_source_hash(str(ROOT))}"
+
+
+def stage_key(kind: str, config: dict[str, Any], dep_keys: list[str], version: str | None = None) -> str:
+    return _sha({"kind": kind, "config": config, "deps": list(dep_keys), "code": version or code_version()})
+
+
+# ---- the plan --------------------------------------------------------------------------------------------
+def _no_none(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in d.items() if v is not None}
+
+
+def dataset_fingerprint(path: str | Path) -> str:
+    """Names, sizes and modification times of a dataset folder's files: the scene stage of a
+    dataset folder must change key when the folder's contents change."""
+    root = Path(path)
+    entries = []
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            st = p.stat()
+            entries.append([p.relative_to(root).as_posix(), st.st_size, st.st_mtime_ns])
+    return _sha(entries)
+
+
+def model_label_for_k(k: int) -> str:
+    return f"top{k}"
+
+
+def build_plan(cfg: dict[str, Any]) -> Plan:
+    """The stages a composed config (``pipelines.config.compose_config``) asks for.  The config
+    is validated and normalised first (idempotent), so a JSON request's dict works too."""
+    from pipelines.config import validate
+
+    cfg = validate(cfg)
+    version = code_version()
+    stages: list[StageSpec] = []
+    by_name: dict[str, StageSpec] = {}
+    runtime = {"progress": bool(cfg.get("progress", False)), "threads": int(cfg.get("threads", 0))}
+
+    def add(name: str, kind: str, config: dict[str, Any], deps: list[str]) -> StageSpec:
+        if name in by_name:
+            raise ValueError(f"duplicate stage name {name!r}")
+        spec = StageSpec(name, kind, config, deps, stage_key(kind, config, [by_name[d].key for d in deps], version), dict(runtime))
+        stages.append(spec)
+        by_name[name] = spec
+        return spec
+
+    scene, data = cfg["scene"], cfg["data"]
+    if scene["kind"] == "dataset":
+        scene_cfg = {"kind": "dataset", "name": scene["name"], "path": scene["path"], "fingerprint": dataset_fingerprint(scene["path"])}
+    else:
+        scene_cfg = {"kind": "simulated", "name": scene["name"], "simulator": scene["simulator"],
+                     "simulate": _no_none({k: data.get(k) for k in ("resolution", "num_train", "num_val", "num_test", "supersample")})}
+    add(SCENE, "scene", scene_cfg, [])
+    load = {"background": data["background"], "downscale": data["downscale"]}
+
+    expert, moe = cfg["expert"], cfg["moe"]
+    M = int(moe["num_experts"])
+    pre_train = _no_none(cfg["train"]["pretrain"])
+    ft_train = _no_none(cfg["train"]["finetune"])
+    experts = []
+    for i, factor in enumerate(expert["capacity_factors"][:M]):
+        spec = add(f"pretrain/expert{i}", "pretrain",
+                   {"family": expert["family"], "kwargs": expert["kwargs"], "capacity_factor": float(factor),
+                    "train": pre_train, "load": load}, [SCENE])
+        experts.append(spec.name)
+
+    moe_common = _no_none({k: moe.get(k) for k in ("weights", "normalizer", "combine", "renormalize")})
+    trained: list[tuple[str, str, dict[str, Any]]] = []  # (label, training stage, budget)
+    pre_steps = int(pre_train["steps"])
+    ft_steps = int(ft_train["steps"])
+    moe_budget = {"pretrain_steps_per_expert": pre_steps, "num_experts": M, "finetune_steps": ft_steps,
+                  "total_steps": M * pre_steps + ft_steps,
+                  "statement": f"{M} experts pretrained {pre_steps} steps each, then {ft_steps} joint finetune steps"}
+    for k in moe["top_k"]:
+        mcfg = {"top_k": int(k), "ensemble": False, "lambda_aux": float(moe["lambda_aux"]), **moe_common,
+                "gate": moe.get("gate") or {}, "filter": moe.get("filter") or {}}
+        spec = add(f"finetune/{model_label_for_k(k)}", "finetune",
+                   {"moe": mcfg, "num_experts": M, "train": ft_train, "load": load}, [SCENE, *experts])
+        trained.append((model_label_for_k(k), spec.name, moe_budget))
+    if moe.get("ensemble", True) and M > 1:
+        # the ensemble has no gate: lambda, the gate and the aux-loss options do not apply, so they
+        # stay out of its config (and key) -- a lambda sweep finetunes one ensemble
+        mcfg = {"top_k": M, "ensemble": True, "lambda_aux": 0.0,
+                **_no_none({"combine": moe.get("combine")}), "filter": moe.get("filter") or {}}
+        spec = add("finetune/ensemble", "finetune", {"moe": mcfg, "num_experts": M, "train": ft_train, "load": load},
+                   [SCENE, *experts])
+        trained.append(("ensemble", spec.name, moe_budget))
+    if cfg.get("baseline", True):
+        top = experts[-1]
+        spec = add(BASELINE, "baseline", {"extra_steps": ft_steps, "train": pre_train, "load": load}, [SCENE, top])
+        trained.insert(0, ("baseline", spec.name,
+                           {"pretrain_steps": pre_steps, "extra_steps": ft_steps, "total_steps": pre_steps + ft_steps,
+                            "expert": M - 1, "capacity_factor": float(expert["capacity_factors"][M - 1]),
+                            "statement": f"the highest-resolution expert (expert{M - 1}) trained {pre_steps} + {ft_steps} steps, "
+                                         f"as many extra steps as the MoE finetune takes"}))
+
+    eval_cfg = _no_none({k: v for k, v in cfg["eval"].items() if k != "experts"})
+    models: list[dict[str, Any]] = []
+    if cfg["eval"].get("experts", True):
+        for i, name in enumerate(experts):
+            budget = {"pretrain_steps": pre_steps, "total_steps": pre_steps, "capacity_factor": float(expert["capacity_factors"][i])}
+            ev = add(f"evaluate/expert{i}", "evaluate", {"model": f"expert{i}", "eval": eval_cfg, "load": load, "budget": budget},
+                     [SCENE, name])
+            models.append({"label": f"expert{i}", "role": "expert", "evaluate": ev.name, "train": [name]})
+    for label, train_stage, budget in trained:
+        ev = add(f"evaluate/{label}", "evaluate", {"model": label, "eval": eval_cfg, "load": load, "budget": budget},
+                 [SCENE, train_stage])
+        pre = [experts[-1]] if label == "baseline" else list(experts)
+        role = "baseline" if label == "baseline" else ("ensemble" if label == "ensemble" else "moe")
+        models.append({"label": label, "role": role, "evaluate": ev.name, "train": [*pre, train_stage]})
+
+    meta = {"scene": scene["name"], "family": expert["family"], "num_experts": M, "lambda_aux": float(moe["lambda_aux"]),
+            "top_k": list(moe["top_k"]), "code_version": version, "name": cfg.get("name") or f"{scene['name']}-{expert['family']}-M{M}"}
+    deps = [m["evaluate"] for m in models] + sorted({t for m in models for t in m["train"]})
+    add(REPORT, "report", {"models": models, "meta": {k: v for k, v in meta.items() if k != "code_version"}}, deps)
+    return Plan(stages, meta)

@@ -1,0 +1,460 @@
+"""Stages: pure functions of their resolved config and their inputs' outputs.
+
+:func:`run_stage` is the one entry point (the CLI runs it in-process, the service's
+workers call it remotely): it takes a serialisable :class:`~pipelines.graph.StageSpec`
+(or its dict), the outputs of the stage's dependencies (by stage name) and a work
+folder, and returns the stage's outputs -- a JSON-serialisable dict whose ``files``
+hold paths relative to the work folder.  It is idempotent: a stage whose key is in the
+cache returns the cached outputs without running; a stage that was killed resumes from
+its last checkpoint (its folder is a function of its key).
+
+Stage kinds are a registry (``kind -> callable(StageContext) -> dict``) so tests and
+other front ends can inject their own functions (:func:`override_stages`).  The real
+ones import torch lazily: importing this module stays cheap.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import json
+import random
+import shutil
+import signal
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from pipelines.cache import StageCache
+from pipelines.config import flatten
+from pipelines.graph import StageSpec, code_version
+from pipelines.tracking import STAGE_KEY_TAG, MetricBuffer, Tracker
+
+OUTPUTS_NAME = "outputs.json"
+FIELD_NAME = "field.pt"
+
+
+@dataclass
+class StageContext:
+    """What a stage function sees.  ``inputs``: dependency name -> its outputs (as returned
+    by :func:`run_stage`); ``log_metrics(step, dict)`` logs stepped metrics; ``log_artifact``
+    attaches a file or folder to the stage's MLflow run."""
+
+    spec: StageSpec
+    inputs: dict[str, dict[str, Any]]
+    stage_dir: Path
+    workdir: Path
+    log_metrics: Callable[[int, dict[str, Any]], None]
+    log_artifact: Callable[..., None]
+    log_summary: Callable[[dict[str, float]], None] = lambda metrics: None
+    tracking: dict[str, Any] | None = None
+    run_id: str | None = None
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return self.spec.config
+
+    def file(self, dep: str, name: str) -> Path:
+        """Absolute path of the file ``name`` produced by dependency ``dep``."""
+        files = self.inputs[dep].get("files") or {}
+        if name not in files:
+            raise KeyError(f"stage {self.spec.name!r}: input {dep!r} has no file {name!r} (has {sorted(files)})")
+        p = Path(files[name])
+        return p if p.is_absolute() else self.workdir / p
+
+    def dep_of_kind(self, kind: str) -> list[str]:
+        return [d for d in self.spec.deps if self.inputs[d].get("kind") == kind]
+
+
+StageFn = Callable[[StageContext], dict[str, Any]]
+_KINDS: dict[str, StageFn] = {}
+
+
+def register_stage(kind: str) -> Callable[[StageFn], StageFn]:
+    def deco(fn: StageFn) -> StageFn:
+        _KINDS[kind] = fn
+        return fn
+
+    return deco
+
+
+def stage_kinds() -> dict[str, StageFn]:
+    return dict(_KINDS)
+
+
+@contextlib.contextmanager
+def override_stages(fns: dict[str, StageFn]) -> Iterator[None]:
+    """Temporarily replace stage functions (tests inject fakes; the registry is restored after)."""
+    saved = dict(_KINDS)
+    _KINDS.update(fns)
+    try:
+        yield
+    finally:
+        _KINDS.clear()
+        _KINDS.update(saved)
+
+
+class StageFailed(RuntimeError):
+    """A stage raised; ``stage`` names it, the cause is chained."""
+
+    def __init__(self, stage: str, cause: BaseException) -> None:
+        self.stage = stage
+        super().__init__(f"stage {stage!r} failed: {type(cause).__name__}: {str(cause).splitlines()[0] if str(cause) else ''}")
+
+
+# ---- the entry point -------------------------------------------------------------------------------------
+def run_stage(spec: StageSpec | dict[str, Any], inputs: dict[str, dict[str, Any]], workdir: str | Path,
+              tracking: dict[str, Any] | None = None, *, cache: bool = True) -> dict[str, Any]:
+    """Run one stage (or return its cached outputs).
+
+    ``tracking``: None (no MLflow) or ``{"uri", "experiment", "artifact_location",
+    "parent_run_id", "log_checkpoints", "tags"}`` (see :func:`pipelines.tracking.resolve_tracking`).
+    ``cache=False`` runs the stage afresh in a new folder and records nothing in the index
+    (what a "no cache" comparison measures).  Returns the outputs; ``cached`` says whether
+    this call ran the stage."""
+    spec = spec if isinstance(spec, StageSpec) else StageSpec.from_dict(spec)
+    missing = [d for d in spec.deps if d not in inputs]
+    if missing:
+        raise ValueError(f"stage {spec.name!r}: missing inputs {missing}")
+    if spec.kind not in _KINDS:
+        raise ValueError(f"stage {spec.name!r}: unknown stage kind {spec.kind!r}; known: {', '.join(sorted(_KINDS))}")
+    store = StageCache(workdir)
+    if cache:
+        hit = store.get(spec.key)
+        if hit is not None:
+            return {**hit, "cached": True}
+        with store.lock(spec.key):
+            hit = store.get(spec.key)  # finished by another process while we waited
+            if hit is not None:
+                return {**hit, "cached": True}
+            return _execute(spec, inputs, store, store.stage_dir(spec.kind, spec.key), tracking, record=True)
+    stage_dir = store.stage_dir(spec.kind, spec.key).with_name(f"{spec.key[:16]}-nocache-{uuid.uuid4().hex[:8]}")
+    return _execute(spec, inputs, store, stage_dir, tracking, record=False)
+
+
+def _execute(spec: StageSpec, inputs: dict[str, dict[str, Any]], store: StageCache, stage_dir: Path,
+             tracking: dict[str, Any] | None, record: bool) -> dict[str, Any]:
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    tracker = Tracker(tracking) if tracking else None
+    run_id = None
+    if tracker is not None:
+        if record:  # we hold the stage's lock: a RUNNING run of this key belongs to a dead process
+            tracker.fail_stale(spec.key, "the process running this stage died before ending its run (resumed by a later run)")
+        resumed = (stage_dir / "checkpoint.pt").is_file()
+        tags = {"moenerf.stage": spec.name, "moenerf.kind": spec.kind, STAGE_KEY_TAG: spec.key,
+                "moenerf.code_version": code_version(), "moenerf.deps": json.dumps({d: inputs[d].get("key") for d in spec.deps}),
+                "moenerf.stage_dir": store.relative(stage_dir), "moenerf.resumed": str(resumed).lower(),
+                **(tracking.get("tags") or {})}
+        run_id = tracker.start_run(spec.name, parent_run_id=tracking.get("parent_run_id"), tags=tags)
+    metrics = MetricBuffer(tracker, run_id)
+
+    def log_artifact(path: str | Path, artifact_path: str | None = None) -> None:
+        if tracker is not None:
+            tracker.log_artifact(run_id, path, artifact_path)
+
+    def log_summary(values: dict[str, float]) -> None:
+        if tracker is not None:
+            tracker.log_metrics(run_id, values)
+
+    ctx = StageContext(spec, inputs, stage_dir, store.workdir, metrics, log_artifact, log_summary, tracking, run_id)
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    try:
+        if tracker is not None:
+            tracker.log_params(run_id, flatten(spec.config))
+        with _restore_torch_threads(), _sigterm_as_exit():
+            result = _KINDS[spec.kind](ctx)
+        metrics.flush()
+        seconds = time.perf_counter() - t0
+        # CPU seconds of this process (all threads): on a shared machine wall time says little
+        # about the stage's own cost, CPU time says how long it takes on idle cores
+        cpu_seconds = time.process_time() - cpu0
+        outputs = _finish_outputs(spec, result, store, seconds, run_id)
+        outputs["cpu_seconds"] = cpu_seconds
+        (stage_dir / OUTPUTS_NAME).write_text(json.dumps(outputs, indent=2, sort_keys=True))
+        if tracker is not None:
+            tracker.log_metrics(run_id, {"stage_seconds": seconds, "stage_cpu_seconds": cpu_seconds})
+            tracker.end_run(run_id, "FINISHED")
+    except BaseException as exc:
+        with contextlib.suppress(Exception):
+            metrics.flush()
+        if tracker is not None:
+            status = "KILLED" if isinstance(exc, (KeyboardInterrupt, SystemExit)) else "FAILED"
+            with contextlib.suppress(Exception):
+                tracker.end_run(run_id, status, exc)
+        if isinstance(exc, Exception) and not isinstance(exc, StageFailed):
+            raise StageFailed(spec.name, exc) from exc
+        raise
+    # the run ends before the index entry is written: a crash in between reruns the stage
+    # (a no-op resume from its final checkpoint) rather than leaving a run RUNNING forever
+    if record:
+        store.put(spec.key, spec.name, spec.kind, outputs, seconds)
+    return {**outputs, "cached": False}
+
+
+@contextlib.contextmanager
+def _sigterm_as_exit() -> Iterator[None]:
+    """SIGTERM (``kill``, a cancelled Celery task, a SLURM time-out) becomes ``SystemExit`` while a
+    stage runs, so its MLflow run ends KILLED with the reason instead of staying RUNNING.  Only
+    where nobody else handles the signal, and only from the main thread (a Python rule)."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        yield
+        return
+
+    def handler(signum, frame):
+        raise SystemExit(f"terminated by signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def _restore_torch_threads() -> Iterator[None]:
+    """A stage may set torch's thread count (``runtime.threads``); the next job in the same
+    process must not inherit it."""
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch is not None else None
+    try:
+        yield
+    finally:
+        torch = sys.modules.get("torch")
+        if torch is not None and before is not None and torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
+def _finish_outputs(spec: StageSpec, result: dict[str, Any], store: StageCache, seconds: float, run_id: str | None) -> dict[str, Any]:
+    result = dict(result or {})
+    files = {k: store.relative(v) for k, v in (result.pop("files", None) or {}).items()}
+    out = {**result, "files": files, "name": spec.name, "kind": spec.kind, "key": spec.key, "seconds": seconds,
+           "run_id": run_id, "code_version": code_version()}
+    json.dumps(out)  # fail here, not in a worker's result backend, if a stage returns something odd
+    return out
+
+
+# ---- helpers of the real stages ------------------------------------------------------------------------------
+def _prepare(ctx: StageContext) -> None:
+    """Per-stage process state: thread count and seeds (no leak from the previous job)."""
+    import numpy as np
+    import torch
+
+    threads = int(ctx.spec.runtime.get("threads") or 0)
+    if threads > 0:
+        torch.set_num_threads(threads)
+    seed = int(ctx.spec.key[:8], 16)
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+@functools.lru_cache(maxsize=2)
+def _load_scene_cached(path: str, background: str, downscale: int):
+    from moenerf.data.blender import load_blender
+
+    return load_blender(path, background=background, downscale=downscale)
+
+
+def _scene(ctx: StageContext):
+    scene_dep = next(d for d in ctx.spec.deps if ctx.inputs[d].get("kind") == "scene")
+    load = ctx.config.get("load") or {}
+    return _load_scene_cached(str(ctx.file(scene_dep, "dataset")), load.get("background", "white"), int(load.get("downscale", 1)))
+
+
+def _train_config(train: dict[str, Any], ctx: StageContext, **overrides: Any):
+    from moenerf.train import TrainConfig
+
+    return TrainConfig(**{**train, **overrides, "progress": bool(ctx.spec.runtime.get("progress", False))})
+
+
+def _training_outputs(res, field_path: Path, stage_dir: Path) -> dict[str, Any]:
+    return {
+        "files": {"checkpoint": field_path, "training_state": stage_dir / "checkpoint.pt"},
+        "training": {"start_step": res.start_step, "steps_run": res.steps_run, "final_step": res.final_step,
+                     "train_seconds": res.total_seconds, "seconds_this_run": res.seconds,
+                     "final": {k: v for k, v in (res.history[-1] if res.history else {}).items() if isinstance(v, (int, float))}},
+        "num_parameters": int(res.field.num_parameters()),
+        "resolution": res.field.resolution(),
+    }
+
+
+def _train_and_save(ctx: StageContext, field, scene, train_cfg) -> dict[str, Any]:
+    from moenerf.fields.checkpoint import save_checkpoint
+    from moenerf.train import train_field
+
+    res = train_field(field, scene, train_cfg, out_dir=ctx.stage_dir, on_log=ctx.log_metrics)
+    field_path = ctx.stage_dir / FIELD_NAME
+    # the occupancy grid travels with the field: space it marks empty was never trained
+    occupancy = res.occupancy.state_dict() if res.occupancy is not None else None
+    save_checkpoint(field_path, res.field, train_step=res.final_step, stage=ctx.spec.name, stage_key=ctx.spec.key,
+                    occupancy=occupancy)
+    if (ctx.tracking or {}).get("log_checkpoints", True):
+        ctx.log_artifact(field_path, "checkpoint")
+    return _training_outputs(res, field_path, ctx.stage_dir)
+
+
+# ---- the real stages -----------------------------------------------------------------------------------------
+@register_stage("scene")
+def scene_stage(ctx: StageContext) -> dict[str, Any]:
+    """A dataset folder is used where it is; a simulated scene is rendered into the stage folder
+    from the spec in the config (not from a file that could change under the key)."""
+    cfg = ctx.config
+    if cfg["kind"] == "dataset":
+        return {"files": {"dataset": cfg["path"]}, "scene": cfg["name"]}
+    from moenerf.data.simulate import simulate
+
+    spec = {"name": cfg["name"], "kind": "simulated", "simulator": cfg["simulator"]}
+    out = ctx.stage_dir / "dataset"
+    if out.exists():  # a previous attempt died mid-write: simulation is deterministic, start over
+        shutil.rmtree(out)
+    tmp = ctx.stage_dir / "dataset.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    simulate(spec, tmp, **cfg.get("simulate", {}))
+    tmp.rename(out)
+    (ctx.stage_dir / "scene.json").write_text(json.dumps(spec, indent=2))
+    ctx.log_artifact(ctx.stage_dir / "scene.json")
+    return {"files": {"dataset": out}, "scene": cfg["name"]}
+
+
+@register_stage("pretrain")
+def pretrain_stage(ctx: StageContext) -> dict[str, Any]:
+    from moenerf.fields import build_field, families
+
+    _prepare(ctx)
+    cfg = ctx.config
+    scene = _scene(ctx)
+    known = families()
+    if cfg["family"] not in known:
+        raise ValueError(f"unknown expert family {cfg['family']!r}; known: {', '.join(sorted(known))}")
+    kwargs = known[cfg["family"]].scale_capacity(dict(cfg["kwargs"]), float(cfg["capacity_factor"]))
+    field = build_field(cfg["family"], aabb=scene.aabb.tolist(), **kwargs)
+    out = _train_and_save(ctx, field, scene, _train_config(cfg["train"], ctx))
+    out["kwargs"] = {k: v for k, v in kwargs.items() if k != "aabb"}
+    return out
+
+
+def _experts(ctx: StageContext) -> tuple[list, list]:
+    """The pretrained experts and the occupancy grids they were trained with."""
+    from moenerf.fields.checkpoint import load_checkpoint
+
+    loaded = [load_checkpoint(ctx.file(d, "checkpoint")) for d in ctx.dep_of_kind("pretrain")]
+    return [field for field, _ in loaded], [extra.get("occupancy") for _, extra in loaded]
+
+
+@register_stage("finetune")
+def finetune_stage(ctx: StageContext) -> dict[str, Any]:
+    from moenerf.moe import MoEConfig, build_moe
+    from moenerf.train import render_settings_for
+
+    _prepare(ctx)
+    cfg = ctx.config
+    scene = _scene(ctx)
+    experts, occupancies = _experts(ctx)
+    if len(experts) != cfg["num_experts"]:
+        raise ValueError(f"expected {cfg['num_experts']} pretrained experts, got {len(experts)}")
+    train_cfg = _train_config(cfg["train"], ctx)
+    moe = build_moe(experts, MoEConfig.from_any(dict(cfg["moe"])), occupancies=occupancies)
+    # the density filter's alpha must be computed for the step the trainer renders with
+    moe.set_filter_step(render_settings_for(moe, scene, train_cfg.step_ratio, train_cfg.skip_threshold).step_size)
+    return _train_and_save(ctx, moe, scene, train_cfg)
+
+
+@register_stage("baseline")
+def baseline_stage(ctx: StageContext) -> dict[str, Any]:
+    """The highest-resolution expert keeps training: its pretraining state (optimizer, step,
+    occupancy) continues for ``extra_steps`` more steps, so the baseline has the same
+    iteration budget as the MoE's finetune on top of that expert's pretraining."""
+    from moenerf.fields.checkpoint import load_checkpoint
+
+    _prepare(ctx)
+    cfg = ctx.config
+    scene = _scene(ctx)
+    (expert_dep,) = ctx.dep_of_kind("pretrain")
+    state = ctx.stage_dir / "checkpoint.pt"
+    if not state.is_file():
+        tmp = state.with_suffix(".copy")
+        shutil.copyfile(ctx.file(expert_dep, "training_state"), tmp)
+        tmp.replace(state)
+    field, _ = load_checkpoint(ctx.file(expert_dep, "checkpoint"))
+    steps = int(ctx.inputs[expert_dep]["training"]["final_step"]) + int(cfg["extra_steps"])
+    return _train_and_save(ctx, field, scene, _train_config(cfg["train"], ctx, steps=steps))
+
+
+@register_stage("evaluate")
+def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
+    from moenerf.evaluate import EvalConfig, evaluate_field
+    from moenerf.fields.checkpoint import load_checkpoint
+
+    _prepare(ctx)
+    cfg = ctx.config
+    scene = _scene(ctx)
+    (model_dep,) = [d for d in ctx.spec.deps if ctx.inputs[d].get("kind") != "scene"]
+    field, saved = load_checkpoint(ctx.file(model_dep, "checkpoint"))
+    eval_cfg = EvalConfig(**cfg["eval"])
+    if hasattr(field, "set_filter_step"):
+        from moenerf.train import render_settings_for
+
+        field.set_filter_step(render_settings_for(field, scene, eval_cfg.step_ratio, eval_cfg.skip_threshold).step_size)
+    training = ctx.inputs[model_dep].get("training")
+    extra = {"model": cfg["model"], "budget": cfg["budget"], "training": training,
+             "stage": {"name": ctx.spec.name, "key": ctx.spec.key, "model_stage": model_dep, "model_key": ctx.inputs[model_dep]["key"]}}
+    results = evaluate_field(field, scene, eval_cfg, ctx.stage_dir, extra=extra, occupancy=saved.get("occupancy"))
+    summary = summarize_results(results)
+    ctx.log_summary({k: v for k, v in summary.items() if v is not None})
+    ctx.log_artifact(ctx.stage_dir / "results.json")
+    if (ctx.stage_dir / "renders").is_dir():
+        ctx.log_artifact(ctx.stage_dir / "renders", "renders")
+    return {"files": {"results": ctx.stage_dir / "results.json", "renders": ctx.stage_dir / "renders"},
+            "model": cfg["model"], "metrics": summary}
+
+
+def summarize_results(results: dict[str, Any]) -> dict[str, Any]:
+    m = results["metrics"]
+    out = {"psnr": m["psnr"]["mean"], "ssim": m["ssim"]["mean"], "lpips": m["lpips"]["mean"],
+           "gflops_per_image": m["gflops_per_image"], "nonzero_parameters": m["nonzero_parameters"],
+           "render_seconds_per_image": results["timings"]["render_seconds_per_image"]}
+    for name, share in expert_shares(results).items():
+        out[f"share_{name}"] = share
+    return out
+
+
+def expert_shares(results: dict[str, Any]) -> dict[str, float]:
+    """Share of the points each expert evaluated on the test views, from the FLOP meter's point
+    counts (the mixture names its experts' cost components ``expert{i}``)."""
+    points = (results.get("cost") or {}).get("points_by_component_per_image") or {}
+    per_expert: dict[str, float] = {}
+    for comp, n in points.items():
+        head, _, tail = comp.partition(".")
+        if head.startswith("expert") and head[6:].isdigit() and tail in ("forward", ""):
+            per_expert[head] = per_expert.get(head, 0.0) + float(n)
+    total = sum(per_expert.values())
+    if not total or len(per_expert) < 2:
+        return {}
+    return {k: per_expert[k] / total for k in sorted(per_expert, key=lambda s: int(s[6:]))}
+
+
+@register_stage("report")
+def report_stage(ctx: StageContext) -> dict[str, Any]:
+    from pipelines.report import collect_models, write_report
+
+    models = collect_models(ctx.config["models"], ctx.inputs, ctx.workdir)
+    files = write_report(models, ctx.config["meta"], ctx.stage_dir)
+    for path in files.values():
+        ctx.log_artifact(path, "report")
+    return {"files": files, "models": models}
+
+
+def seed_everything(seed: int) -> None:
+    """Python, numpy and torch generators (what a job resets before it starts)."""
+    random.seed(seed)
+    with contextlib.suppress(ImportError):
+        import numpy as np
+
+        np.random.seed(seed % 2**32)
+    if "torch" in sys.modules:  # only if loaded: a torch-free caller stays torch-free
+        sys.modules["torch"].manual_seed(seed)

@@ -1,0 +1,173 @@
+"""Stage orchestration with injected fake stage functions: caching by key, idempotence,
+serialisable outputs, failures recorded as FAILED runs, one copy of a stage at a time."""
+
+import copy
+import json
+import multiprocessing as mp
+import time
+
+import pytest
+from pipeline_support import CALLS, FAKES, fake_stages, mlflow_template, sqlite_tracking  # noqa: F401  (fixtures)
+
+from pipelines.cache import StageCache
+from pipelines.config import compose_config
+from pipelines.graph import build_plan
+from pipelines.run import run_pipeline, steps_executed
+from pipelines.stages import StageFailed, override_stages, run_stage
+
+
+@pytest.fixture(scope="module")
+def base_cfg():
+    return compose_config(["experiment=tiny", "tracking=off", "moe.top_k=[1,2]"])
+
+
+def _cfg(base, workdir, tracking=None, **moe):
+    cfg = copy.deepcopy(base)
+    cfg["workdir"] = str(workdir)
+    cfg["moe"].update(moe)
+    M = cfg["moe"]["num_experts"]
+    cfg["expert"]["capacity_factors"] = [2.0**i for i in range(M)]
+    if tracking:
+        cfg["tracking"] = tracking
+    return cfg
+
+
+def test_a_finished_pipeline_is_served_from_the_cache(base_cfg, tmp_path, fake_stages):
+    first = run_pipeline(_cfg(base_cfg, tmp_path))
+    ran = list(fake_stages)
+    assert set(ran) == {n for n in first["stages"] if n != "report"}
+    assert not any(s["cached"] for s in first["stages"].values())
+    fake_stages.clear()
+    second = run_pipeline(_cfg(base_cfg, tmp_path))
+    assert fake_stages == [] and all(s["cached"] for s in second["stages"].values())
+    assert steps_executed(second) == 0
+    assert second["models"] == first["models"]
+
+
+def test_a_sweep_trains_each_expert_once(base_cfg, tmp_path, fake_stages):
+    total_steps = 0
+    for lam in (1e-4, 1e-3):
+        for M in (2, 3):
+            total_steps += steps_executed(run_pipeline(_cfg(base_cfg, tmp_path, lambda_aux=lam, num_experts=M)))
+    pretrains = [c for c in fake_stages if c.startswith("pretrain/")]
+    assert sorted(pretrains) == ["pretrain/expert0", "pretrain/expert1", "pretrain/expert2"]
+    assert fake_stages.count("finetune/top1") == 4 and fake_stages.count("finetune/ensemble") == 2
+    assert fake_stages.count("baseline/extended") == 2
+    pre, ft = base_cfg["train"]["pretrain"]["steps"], base_cfg["train"]["finetune"]["steps"]
+    # 3 experts + (2 k-values x 4 jobs) finetunes + 2 ensembles + 2 baselines
+    assert total_steps == 3 * pre + 8 * ft + 2 * ft + 2 * ft
+
+
+def test_run_stage_is_idempotent_and_serialisable(base_cfg, tmp_path, fake_stages):
+    plan = build_plan(_cfg(base_cfg, tmp_path))
+    spec = plan.stage("scene").to_dict()
+    out = run_stage(json.loads(json.dumps(spec)), {}, str(tmp_path))
+    assert out["cached"] is False and out["key"] == spec["key"]
+    assert not out["files"]["dataset"].startswith("/")  # relative to the work folder
+    assert (tmp_path / out["files"]["dataset"] / "transforms_train.json").is_file()
+    json.dumps(out)
+    again = run_stage(spec, {}, str(tmp_path))
+    assert again["cached"] is True and {k: v for k, v in again.items() if k != "cached"} == \
+        {k: v for k, v in out.items() if k != "cached"}
+    assert fake_stages == ["scene"]
+    assert StageCache(tmp_path).get(spec["key"])["files"] == out["files"]
+    with pytest.raises(ValueError, match="missing inputs"):
+        run_stage(plan.stage("pretrain/expert0"), {}, str(tmp_path))
+
+
+def test_cache_off_runs_again_in_a_fresh_folder(base_cfg, tmp_path, fake_stages):
+    spec = build_plan(_cfg(base_cfg, tmp_path)).stage("scene")
+    a = run_stage(spec, {}, tmp_path, cache=False)
+    b = run_stage(spec, {}, tmp_path, cache=False)
+    assert fake_stages == ["scene", "scene"] and a["files"] != b["files"]
+    assert StageCache(tmp_path).get(spec.key) is None
+
+
+def _boom(ctx):
+    ctx.log_metrics(1, {"loss": 2.0})
+    raise RuntimeError("out of luck at step 1\nsecond line")
+
+
+@pytest.mark.slow
+def test_a_failed_stage_ends_failed_with_its_reason_and_reruns_alone(base_cfg, tmp_path, fake_stages, mlflow_template):
+    import mlflow
+    from mlflow import MlflowClient
+
+    tracking = sqlite_tracking(mlflow_template, tmp_path)
+    cfg = _cfg(base_cfg, tmp_path, tracking)
+    with override_stages({"baseline": _boom}):
+        with pytest.raises(StageFailed) as info:
+            run_pipeline(cfg)
+    assert info.value.stage == "baseline/extended"
+    assert mlflow.active_run() is None
+    client = MlflowClient(tracking["uri"])
+    exp = client.get_experiment_by_name("test").experiment_id
+    failed = client.search_runs([exp], filter_string="attributes.status = 'FAILED'")
+    names = {r.info.run_name: r for r in failed}
+    assert set(names) == {"baseline/extended", "pipeline:" + build_plan(cfg).meta["name"]}
+    assert names["baseline/extended"].data.tags["failure_reason"] == "RuntimeError: out of luck at step 1"
+    assert names["baseline/extended"].data.metrics["loss"] == 2.0  # metrics logged before the failure are kept
+    assert client.search_runs([exp], filter_string="attributes.status = 'RUNNING'") == []
+
+    fake_stages.clear()
+    out = run_pipeline(cfg)
+    assert "baseline/extended" in fake_stages and not any(c.startswith(("pretrain", "finetune")) for c in fake_stages)
+    assert out["stages"]["pretrain/expert0"]["cached"] and not out["stages"]["baseline/extended"]["cached"]
+
+
+@pytest.mark.slow
+def test_runs_nest_under_the_pipeline_run_with_params_and_metrics(base_cfg, tmp_path, fake_stages, mlflow_template):
+    from mlflow import MlflowClient
+
+    tracking = sqlite_tracking(mlflow_template, tmp_path)
+    out = run_pipeline(_cfg(base_cfg, tmp_path, tracking))
+    client = MlflowClient(tracking["uri"])
+    exp = client.get_experiment_by_name("test").experiment_id
+    children = client.search_runs([exp], filter_string=f"tags.`mlflow.parentRunId` = '{out['run_id']}'")
+    assert {r.info.run_name for r in children} == set(out["stages"])
+    pre = next(r for r in children if r.info.run_name == "pretrain/expert1")
+    assert pre.data.params["capacity_factor"] == "2.0" and pre.data.params["train.steps"] == "20"
+    assert [m.step for m in client.get_metric_history(pre.info.run_id, "loss")] == [1, 7, 13, 19]
+    parent = client.get_run(out["run_id"])
+    assert parent.info.status == "FINISHED" and parent.data.params["moe.num_experts"] == "2"
+    assert "psnr/top2" in parent.data.metrics and "psnr/baseline" in parent.data.metrics
+    assert {a.path for a in client.list_artifacts(out["run_id"], "report")} >= {"report/report.md", "report/report.json"}
+
+
+def _slow_scene(ctx):
+    with open(ctx.workdir / "executions.txt", "a") as f:
+        f.write(f"{ctx.spec.name}\n")
+    time.sleep(1.0)
+    return FAKES["scene"](ctx)
+
+
+def _worker(spec, workdir, queue):
+    with override_stages({"scene": _slow_scene}):
+        queue.put(run_stage(spec, {}, workdir)["cached"])
+
+
+def test_two_processes_never_run_one_stage_twice(base_cfg, tmp_path):
+    spec = build_plan(_cfg(base_cfg, tmp_path)).stage("scene").to_dict()
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=_worker, args=(spec, str(tmp_path), queue)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+    assert sorted(queue.get(timeout=5) for _ in procs) == [False, True]
+    assert (tmp_path / "executions.txt").read_text().splitlines() == ["scene"]
+
+
+@pytest.mark.slow
+def test_a_run_left_running_by_a_dead_process_is_marked_failed(base_cfg, tmp_path, fake_stages, mlflow_template):
+    from mlflow import MlflowClient
+
+    from pipelines.tracking import STAGE_KEY_TAG, Tracker
+
+    tracking = sqlite_tracking(mlflow_template, tmp_path)
+    spec = build_plan(_cfg(base_cfg, tmp_path)).stage("scene")
+    stale = Tracker(tracking).start_run("scene", tags={STAGE_KEY_TAG: spec.key})  # as if SIGKILLed mid-stage
+    run_stage(spec, {}, tmp_path, tracking)
+    run = MlflowClient(tracking["uri"]).get_run(stale)
+    assert run.info.status == "FAILED" and "died" in run.data.tags["failure_reason"]
