@@ -54,7 +54,8 @@ def run_scene(name: str, data_root: Path, args) -> list[dict]:
         result = train_field(field, scene, slice_cfg, out_dir=args.workdir / name)
         field = result.field
         train_time = result.total_seconds
-        ev = evaluate_field(field, scene, EvalConfig(max_images=args.eval_images, write_renders=False))
+        ev = evaluate_field(field, scene, EvalConfig(max_images=args.eval_images, write_renders=False),
+                            occupancy=result.occupancy)
         hist = result.history[-1] if result.history else {}
         curve.append({
             "scene": name,
