@@ -34,6 +34,8 @@ def collect_models(models_cfg: list[dict[str, Any]], inputs: dict[str, dict[str,
         own = inputs[m["train"][-1]].get("training") or {}
         total = sum(float((inputs[t].get("training") or {}).get("train_seconds") or 0.0) for t in m["train"])
         rec = model_record(m["label"], m["role"], results, own.get("train_seconds"), total, ev.get("run_id"))
+        cpu = [inputs[t].get("cpu_seconds") for t in m["train"]]
+        rec["total_cpu_seconds"] = sum(cpu) if all(c is not None for c in cpu) else None
         rec["key"] = ev.get("key")  # the evaluation's stage key: one model shared by several jobs of a sweep
         out.append(rec)
     return out
@@ -145,6 +147,7 @@ TABLE_ROWS = [
     ("‖w‖₀ ↓", "nonzero_parameters", "params"), ("GFLOPs/img ↓", "gflops_per_image", ""),
     ("Time ↓ (own stage)", "train_seconds", "time"), ("Time incl. pretraining", "total_train_seconds", "time"),
     ("Render s/img", "render_seconds_per_image", ""),
+    ("CPU s of the training stages", "total_cpu_seconds", "time"),
 ]
 
 
@@ -299,7 +302,9 @@ def write_report(models: list[dict[str, Any]], meta: dict[str, Any], out_dir: st
     if moe_budget:
         lines.append(f"- MoE / ensemble: {moe_budget.get('statement')}")
     lines += ["", "Times are training wall seconds as measured by the stages that produced each model "
-                  "(a stage reused from the cache keeps the time it took when it ran).", ""]
+                  "(a stage reused from the cache keeps the time it took when it ran).  On a shared machine wall "
+                  "time depends on the other load; the CPU seconds of the stages (all threads, including data "
+                  "loading) say what the work itself cost.", ""]
     lines += ["## Figures", ""] + [f"![{k}]({v.name})" for k, v in files.items()]
     md = out_dir / "report.md"
     md.write_text("\n".join(lines) + "\n")

@@ -381,8 +381,14 @@ def baseline_stage(ctx: StageContext) -> dict[str, Any]:
         shutil.copyfile(ctx.file(expert_dep, "training_state"), tmp)
         tmp.replace(state)
     field, _ = load_checkpoint(ctx.file(expert_dep, "checkpoint"))
-    steps = int(ctx.inputs[expert_dep]["training"]["final_step"]) + int(cfg["extra_steps"])
-    return _train_and_save(ctx, field, scene, _train_config(cfg["train"], ctx, steps=steps))
+    pretraining = ctx.inputs[expert_dep]["training"]
+    steps = int(pretraining["final_step"]) + int(cfg["extra_steps"])
+    out = _train_and_save(ctx, field, scene, _train_config(cfg["train"], ctx, steps=steps))
+    # the resumed state carries the pretraining's clock: this stage's own time is the extension
+    prior = float(pretraining.get("train_seconds") or 0.0)
+    out["training"]["pretrain_seconds"] = prior
+    out["training"]["train_seconds"] = max(0.0, out["training"]["train_seconds"] - prior)
+    return out
 
 
 @register_stage("evaluate")

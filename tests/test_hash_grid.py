@@ -194,6 +194,18 @@ def test_forward_shapes_ranges_and_empty_input():
     assert (g.density(x) > 0).all()
 
 
+@pytest.mark.parametrize("activation", ["trunc_exp", "softplus"])
+def test_alpha_init_sets_the_initial_density(activation):
+    f = small(alpha_init=1e-2, density_activation=activation, sampling_resolution=16)
+    with torch.no_grad():
+        f.density_net[-1].weight[0].zero_()  # the log-density output is then its bias alone
+    sigma = f.density(torch.rand(20, 3) - 0.5)
+    voxel = 2.0 / 16  # 16 sampling cells on the 2-unit axis (cubic voxels)
+    assert torch.allclose(1 - torch.exp(-sigma * voxel), torch.full_like(sigma, 1e-2), rtol=1e-4)
+    with pytest.raises(ValueError, match="alpha_init"):
+        small(alpha_init=0.0)
+
+
 def test_flops_per_point_hand_count_and_counters_agree():
     f = small(levels=4, features_per_level=2, geo_features=3, density_hidden=8, color_hidden=8, color_layers=2, sh_degree=2)
     # encoding: 4 levels x (2*8*2 interpolation + 8*3*2 hashing) = 4 * 80 = 320

@@ -14,8 +14,10 @@ a colour MLP on [all 1 + geo_features outputs, SH(d) of degree 4] (32 -> 64 -> 6
 ngp_pl's layout.  Density activation: the truncated exponential, sigma = exp(min(s, 15)) with
 gradient exp(min(s, 15)) everywhere (ngp_pl clamps only the gradient; clamping the value too
 keeps sigma finite, 3.3e6 per world unit at most, which is opaque over any sampling step);
-``density_activation="softplus"`` is the alternative.  Points outside the box read zero
-features and have zero density.
+``density_activation="softplus"`` is the alternative.  ``alpha_init`` (None: PyTorch's
+default init, as Instant-NGP) sets the initial bias of the log-density output so that alpha
+over one sampling voxel starts at that value, as the dense and TensoRF experts start.  Points
+outside the box read zero features and have zero density.
 
 Learning rates (Instant-NGP, ngp_pl): 1e-2 for the tables and both MLPs, Adam eps 1e-15
 (the paper's; it keeps rarely-touched hash entries moving), weight decay 1e-6 on the MLPs.
@@ -239,6 +241,7 @@ class HashGridField(Field):
         sh_degree: int = 4,
         sampling_resolution: int | None = None,
         density_activation: str = "trunc_exp",
+        alpha_init: float | None = None,
         lr_table: float = 1e-2,
         lr_mlp: float = 1e-2,
         weight_decay_mlp: float = 1e-6,
@@ -261,6 +264,7 @@ class HashGridField(Field):
             sh_degree=int(sh_degree),
             sampling_resolution=None if sampling_resolution is None else int(sampling_resolution),
             density_activation=str(density_activation),
+            alpha_init=None if alpha_init is None else float(alpha_init),
             lr_table=float(lr_table),
             lr_mlp=float(lr_mlp),
             weight_decay_mlp=float(weight_decay_mlp),
@@ -282,6 +286,15 @@ class HashGridField(Field):
         self.encoding = HashEncoding(levels, features_per_level, log2_table_size, base_resolution, finest_resolution, axis_scale)
         self.density_net = MLP([self.encoding.out_dim, density_hidden, 1 + geo_features])
         self.color_net = MLP([1 + geo_features + spherical_harmonics_dim(sh_degree)] + [color_hidden] * color_layers + [3])
+        if alpha_init is not None:
+            # start the log-density output where alpha over one sampling voxel is alpha_init
+            if not 0.0 < alpha_init < 1.0:
+                raise ValueError(f"hash: alpha_init must be in (0, 1), got {alpha_init}")
+            voxel = float(((self.aabb[1] - self.aabb[0]) / torch.tensor(self.sampling_grid)).mean())
+            sigma0 = -math.log1p(-alpha_init) / voxel
+            raw0 = math.log(sigma0) if density_activation == "trunc_exp" else math.log(math.expm1(sigma0))
+            with torch.no_grad():
+                self.density_net[-1].bias[0] = raw0
 
     # ---- the field -----------------------------------------------------------------------------
     def _density_and_geo(self, x: Tensor) -> tuple[Tensor, Tensor]:
