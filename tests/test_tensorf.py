@@ -17,7 +17,8 @@ AABB = [[-1.0, -1.0, -0.5], [1.0, 1.0, 0.5]]
 
 
 def small(**kw):
-    args = dict(aabb=AABB, num_voxels=12 * 12 * 6, density_components=2, app_components=3, app_dim=4, mlp_hidden=8)
+    args = dict(aabb=AABB, num_voxels=12 * 12 * 6, density_components=2, app_components=3, app_dim=4, mlp_hidden=8,
+                upsample_steps=[])
     return build_field("tensorf", **{**args, **kw})
 
 

@@ -157,7 +157,7 @@ class _WeightedRowGather(torch.autograd.Function):
             else:
                 # wide tables (VM planes): sort the indices once, then one fused weighted sum per row
                 if order is None:
-                    sorted_idx, order = torch.sort(flat_idx)
+                    sorted_idx, order = torch.sort(flat_idx, stable=True)  # stable: reproducible sums
                     counts = torch.bincount(sorted_idx, minlength=rows)
                     offsets = torch.zeros(rows, dtype=torch.long, device=idx.device)
                     torch.cumsum(counts[:-1], 0, out=offsets[1:])

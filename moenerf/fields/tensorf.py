@@ -270,8 +270,8 @@ class TensoRFField(Field):
         alpha_init: float = 1e-2,
         distance_scale: float = 25.0,
         init_scale: float = 0.1,
-        upsample_steps: list[int] | tuple[int, ...] = (),
-        num_voxels_init: int | None = None,
+        upsample_steps: list[int] | tuple[int, ...] = (200, 400, 600, 800),
+        num_voxels_init: int | None = 32**3,
         current_num_voxels: int | None = None,
         l1_weight: float = 0.0,
         lr_factors: float = 0.02,
@@ -282,6 +282,7 @@ class TensoRFField(Field):
         if num_voxels_init is None:
             # without a stated start, upsampling begins at a third of the final size per axis
             num_voxels_init = num_voxels if not upsample_steps else max(8, int(num_voxels) // 27)
+        num_voxels_init = min(int(num_voxels_init), int(num_voxels))  # a schedule only grows
         if current_num_voxels is None:
             current_num_voxels = voxel_schedule(num_voxels_init, num_voxels, len(upsample_steps))[0]
         for name, value in (("num_voxels", num_voxels), ("num_voxels_init", num_voxels_init), ("current_num_voxels", current_num_voxels)):
