@@ -6,7 +6,9 @@ stage caching and once with caching disabled, in-process, one job after the othe
 
 Prints the wall time of each sweep, their ratio, the stages and optimisation steps each one
 executed, and the no-cache cost estimated from the cached sweep's own stage times (every stage
-of every job at the time it took when it ran) as a cross-check of the measured ratio.
+of every job at the time it took when it ran) as a cross-check of the measured ratio.  With the
+tiny preset fixed per-stage costs (evaluation, the report's plots) weigh as much as training;
+``--set train.pretrain.steps=200`` shows a sweep where training dominates.
 """
 
 from __future__ import annotations
@@ -67,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         print(f"sweep: {len(points)} jobs (lambda in {{{args.lambdas}}} x M in {{{args.experts}}}), preset {args.preset}, "
               f"{args.threads} thread(s), tracking {'on' if args.tracking else 'off'}")
+        # one throwaway job first: lazy imports, kernel warm-up and the first plot would otherwise
+        # be charged to whichever sweep runs first
+        run_sweep(root / "warmup", points[:1], True, args.tracking, args.threads)
         cached = run_sweep(root / "cached", points, True, args.tracking, args.threads)
         print(f"with stage cache : {cached['wall']:8.1f} s wall   stages run {cached['stages_run']:3d}, reused {cached['stages_reused']:3d}   "
               f"optimisation steps {cached['steps']}")

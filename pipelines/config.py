@@ -338,9 +338,15 @@ def _reason(exc: BaseException) -> str:
 
 
 def _one_line(text: str) -> str:
+    """The informative line of a Hydra/OmegaConf message: without the ``full_key:`` trailers, and
+    past Hydra's "Error merging override ..." preamble, which only repeats the override."""
     lines = [ln.strip() for ln in text.strip().splitlines() if ln.strip()]
     lines = [ln for ln in lines if not ln.startswith(("full_key:", "object_type=", "reference_type="))]
-    return lines[-1] if lines and lines[0].startswith(("Error merging override", "Could not override")) and len(lines) > 1 else (lines[0] if lines else type(text).__name__)
+    if not lines:
+        return "invalid configuration"
+    if len(lines) > 1 and lines[0].startswith(("Error merging override", "Could not override")):
+        return lines[-1]
+    return lines[0]
 
 
 # ---- what composition cannot say ----------------------------------------------------------------

@@ -206,6 +206,17 @@ def cost_sentences(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+def best_expert_sentence(models: list[dict[str, Any]]) -> str | None:
+    """The other fair reference: the best single expert (any resolution) on its own."""
+    experts = [m for m in models if m["role"] == "expert" and m["psnr"] is not None]
+    mixtures = [m for m in ordered(models) if m["role"] in ("moe", "ensemble") and m["psnr"] is not None]
+    if not experts or not mixtures:
+        return None
+    best = max(experts, key=lambda m: m["psnr"])
+    parts = [f"{display_name(m['label'])} {m['psnr'] - best['psnr']:+.2f} dB" for m in mixtures]
+    return f"Against the best single expert ({best['label']}, {best['psnr']:.2f} dB): " + ", ".join(parts) + "."
+
+
 # ---- plots ---------------------------------------------------------------------------------------------------------
 def _pyplot():
     import matplotlib
@@ -231,7 +242,8 @@ def plot_pareto(models: list[dict[str, Any]], cost_key: str, xlabel: str, path: 
     front = pareto_front(pts)
     if len(front) > 1:
         ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "--", color="tab:orange", label="Pareto front", zorder=2)
-        ax.legend(loc="lower right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)
+    ax.margins(x=0.12, y=0.12)  # room for the labels of the extreme points
     ax.set_xlabel(xlabel)
     ax.set_ylabel("test PSNR (dB)")
     ax.set_title(title, fontsize=10)
@@ -296,6 +308,9 @@ def write_report(models: list[dict[str, Any]], meta: dict[str, Any], out_dir: st
         lines += ["Single experts (pretraining only):", "", table_markdown(experts), ""]
     lines += ["## What each dB costs", "", costs_markdown(costs), ""]
     lines += [f"- {s}" for s in cost_sentences(costs)]
+    best = best_expert_sentence(models)
+    if best:
+        lines.append(f"- {best}")
     lines += ["", "## Iteration budget", ""]
     if budget:
         lines.append(f"- baseline: {budget.get('statement')}")
@@ -323,6 +338,9 @@ def summary_text(models: list[dict[str, Any]], meta: dict[str, Any] | None = Non
                      f"{_fmt(m['nonzero_parameters'], 'params'):>8} {_fmt(m['gflops_per_image']):>8} "
                      f"{_fmt(m['train_seconds']):>8} {_fmt(m['total_train_seconds']):>8}")
     lines += cost_sentences(marginal_costs(models))
+    best = best_expert_sentence(models)
+    if best:
+        lines.append(best)
     return "\n".join(lines)
 
 

@@ -439,8 +439,12 @@ def expert_shares(results: dict[str, Any]) -> dict[str, float]:
         if head.startswith("expert") and head[6:].isdigit() and tail in ("forward", ""):
             per_expert[head] = per_expert.get(head, 0.0) + float(n)
     total = sum(per_expert.values())
-    if not total or len(per_expert) < 2:
+    if not total:
         return {}
+    # an expert that was never routed a point records nothing: it still has a share (zero)
+    count = int((results.get("budget") or {}).get("num_experts") or 0)
+    for i in range(count):
+        per_expert.setdefault(f"expert{i}", 0.0)
     return {k: per_expert[k] / total for k in sorted(per_expert, key=lambda s: int(s[6:]))}
 
 

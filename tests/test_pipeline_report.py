@@ -95,3 +95,20 @@ def test_sweep_report_grid_and_cache_savings(tmp_path):
     assert "| 0.0001 | 29.00 (-1.00) | 30.00 (+0.00) |" in md and "| 0.001 | 31.00 (+1.00) | 32.00 (+2.00) |" in md
     assert "reused from the cache: 2 (their original runs took 20.0 s)" in md
     assert "best gain +2.00 dB: Top-1 at M=4, λ=0.001" in md
+
+
+def test_the_best_single_expert_is_stated_too():
+    from pipelines.report import best_expert_sentence
+
+    assert best_expert_sentence(MODELS) == ("Against the best single expert (expert0, 28.00 dB): "
+                                            "Top-1 +1.50 dB, Top-2 +3.00 dB, Ens +3.50 dB.")
+
+
+def test_an_expert_that_got_no_points_has_a_zero_share():
+    from pipelines.stages import expert_shares
+
+    results = {"budget": {"num_experts": 3}, "cost": {"points_by_component_per_image": {
+        "expert2.forward": 30.0, "gate": 30.0, "filter": 60.0}}}
+    assert expert_shares(results) == {"expert0": 0.0, "expert1": 0.0, "expert2": 1.0}
+    single = {"cost": {"points_by_component_per_image": {"dense.forward": 10.0, "dense.density": 10.0}}}
+    assert expert_shares(single) == {}
