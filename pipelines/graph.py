@@ -134,8 +134,21 @@ def code_version() -> str:
     return f"{_package_version()}+{_source_hash(str(ROOT))}"
 
 
+# training settings that change how a stage reports, not what it computes: a stage run with
+# another checkpoint or logging interval is the same stage (a resumed run restores its RNG and
+# optimiser state, so where it checkpointed does not change the result)
+KEY_NEUTRAL_TRAIN = ("checkpoint_every", "log_every", "progress")
+
+
+def _key_config(config: dict[str, Any]) -> dict[str, Any]:
+    train = config.get("train")
+    if not isinstance(train, dict):
+        return config
+    return {**config, "train": {k: v for k, v in train.items() if k not in KEY_NEUTRAL_TRAIN}}
+
+
 def stage_key(kind: str, config: dict[str, Any], dep_keys: list[str], version: str | None = None) -> str:
-    return _sha({"kind": kind, "config": config, "deps": list(dep_keys), "code": version or code_version()})
+    return _sha({"kind": kind, "config": _key_config(config), "deps": list(dep_keys), "code": version or code_version()})
 
 
 # ---- the plan --------------------------------------------------------------------------------------------

@@ -207,12 +207,14 @@ def cost_sentences(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def best_expert_sentence(models: list[dict[str, Any]]) -> str | None:
-    """The other fair reference: the best single expert (any resolution) on its own."""
-    experts = [m for m in models if m["role"] == "expert" and m["psnr"] is not None]
+    """The other fair reference: the best single-expert model of the run, whichever it is -- any
+    pretrained expert on its own (fewer steps, but possibly a better resolution for the scene) or
+    the extended baseline (the highest expert at the mixture's iteration budget)."""
+    singles = [m for m in models if m["role"] in ("expert", "baseline") and m["psnr"] is not None]
     mixtures = [m for m in ordered(models) if m["role"] in ("moe", "ensemble") and m["psnr"] is not None]
-    if not experts or not mixtures:
+    if not singles or not mixtures:
         return None
-    best = max(experts, key=lambda m: m["psnr"])
+    best = max(singles, key=lambda m: m["psnr"])
     parts = [f"{display_name(m['label'])} {m['psnr'] - best['psnr']:+.2f} dB" for m in mixtures]
     return f"Against the best single expert ({best['label']}, {best['psnr']:.2f} dB): " + ", ".join(parts) + "."
 

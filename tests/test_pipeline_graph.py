@@ -75,6 +75,20 @@ def test_keys_are_stable_and_change_with_config_and_code(tiny, monkeypatch):
     assert all(v != a[n] for n, v in _keys(build_plan(tiny)).items())
 
 
+def test_checkpoint_and_log_intervals_do_not_change_keys(tiny):
+    a = _keys(build_plan(tiny))
+    chatty = copy.deepcopy(tiny)
+    for stage in ("pretrain", "finetune"):
+        chatty["train"][stage]["checkpoint_every"] = 7
+        chatty["train"][stage]["log_every"] = 1
+    assert _keys(build_plan(chatty)) == a
+    # ... while what training computes still does
+    other = copy.deepcopy(tiny)
+    other["train"]["finetune"]["batch_rays"] += 1
+    b = _keys(build_plan(other))
+    assert b["pretrain/expert0"] == a["pretrain/expert0"] and b["finetune/top1"] != a["finetune/top1"]
+
+
 def test_a_lambda_sweep_shares_experts_baseline_and_ensemble(tiny):
     lo, hi = _keys(build_plan(_variant(tiny, lambda_aux=1e-4))), _keys(build_plan(_variant(tiny, lambda_aux=1e-2)))
     shared = {"scene", "pretrain/expert0", "pretrain/expert1", "pretrain/expert2", "baseline/extended",

@@ -100,8 +100,13 @@ def test_sweep_report_grid_and_cache_savings(tmp_path):
 def test_the_best_single_expert_is_stated_too():
     from pipelines.report import best_expert_sentence
 
-    assert best_expert_sentence(MODELS) == ("Against the best single expert (expert0, 28.00 dB): "
-                                            "Top-1 +1.50 dB, Top-2 +3.00 dB, Ens +3.50 dB.")
+    # the extended baseline is the best single model here
+    assert best_expert_sentence(MODELS) == ("Against the best single expert (baseline, 30.00 dB): "
+                                            "Top-1 -0.50 dB, Top-2 +1.00 dB, Ens +1.50 dB.")
+    # a lower-resolution expert that beats the extended highest one becomes the reference
+    lucky = [_model("expert1", "expert", 30.5, 1.5, 60.0)] + MODELS
+    assert best_expert_sentence(lucky).startswith("Against the best single expert (expert1, 30.50 dB): Top-1 -1.00 dB")
+    assert best_expert_sentence([m for m in MODELS if m["role"] in ("expert", "baseline")]) is None
 
 
 def test_an_expert_that_got_no_points_has_a_zero_share():
