@@ -7,7 +7,7 @@ data:
   resolution: 100
   num_train: 100
   num_val: 0
-  num_test: 5
+  num_test: 10
 expert:
   kwargs:
     num_voxels: 110592        # 48^3 -> 61^3 -> 76^3 for M=3 (factors 1, 2, 4)
@@ -20,14 +20,14 @@ moe:
   lambda_aux: 1.0e-3
 train:
   pretrain:
-    steps: 300
+    steps: 1500
     batch_rays: 1024
-    checkpoint_every: 250
+    checkpoint_every: 500
     log_every: 50
     occupancy_every: 100
     occupancy_start: 50
   finetune:
-    steps: 100
+    steps: 750
     batch_rays: 1024
     checkpoint_every: 250
     log_every: 50
