@@ -134,6 +134,14 @@ def code_version() -> str:
     return f"{_package_version()}+{_source_hash(str(ROOT))}"
 
 
+def report_code_version() -> str:
+    """A hash of ``pipelines/report.py``: part of the report stage's config, so a changed report
+    is rewritten on the next run while every training and evaluation stage stays cached (the
+    report module is not in :func:`code_version`, which keys every stage)."""
+    path = ROOT / "pipelines" / "report.py"
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "none"
+
+
 # training settings that change how a stage reports, not what it computes: a stage run with
 # another checkpoint or logging interval is the same stage (a resumed run restores its RNG and
 # optimiser state, so where it checkpointed does not change the result)
@@ -259,5 +267,6 @@ def build_plan(cfg: dict[str, Any]) -> Plan:
     meta = {"scene": scene["name"], "family": expert["family"], "num_experts": M, "lambda_aux": float(moe["lambda_aux"]),
             "top_k": list(moe["top_k"]), "code_version": version, "name": cfg.get("name") or f"{scene['name']}-{expert['family']}-M{M}"}
     deps = [m["evaluate"] for m in models] + sorted({t for m in models for t in m["train"]})
-    add(REPORT, "report", {"models": models, "meta": {k: v for k, v in meta.items() if k != "code_version"}}, deps)
+    add(REPORT, "report", {"models": models, "meta": {k: v for k, v in meta.items() if k != "code_version"},
+                           "report_code": report_code_version()}, deps)
     return Plan(stages, meta)

@@ -50,6 +50,9 @@ def model_record(label: str, role: str, results: dict[str, Any], train_seconds: 
         "label": label, "role": role,
         "psnr": m["psnr"]["mean"], "ssim": m["ssim"]["mean"], "lpips": m["lpips"]["mean"],
         "nonzero_parameters": m["nonzero_parameters"], "total_parameters": m.get("total_parameters"),
+        # a mixture's ||w||_0 after pruning the grid entries no routed test point reads (issue 4);
+        # single experts are not pruned, so this row is n/a for them
+        "nonzero_reachable": m.get("nonzero_parameters_reachable"),
         "gflops_per_image": m["gflops_per_image"],
         "train_seconds": train_seconds, "total_train_seconds": total_train_seconds,
         "render_seconds_per_image": (results.get("timings") or {}).get("render_seconds_per_image"),
@@ -147,6 +150,7 @@ TABLE_ROWS = [
     ("‖w‖₀ ↓", "nonzero_parameters", "params"), ("GFLOPs/img ↓", "gflops_per_image", ""),
     ("Time ↓ (own stage)", "train_seconds", "time"), ("Time incl. pretraining", "total_train_seconds", "time"),
     ("Render s/img", "render_seconds_per_image", ""),
+    ("‖w‖₀ read by the test rays (pruned)", "nonzero_reachable", "params"),
     ("CPU s of the training stages", "total_cpu_seconds", "time"),
 ]
 

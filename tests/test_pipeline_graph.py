@@ -123,3 +123,19 @@ def test_a_dataset_folder_scene_is_keyed_by_its_contents(tmp_path):
     (tmp_path / "transforms_train.json").write_text('{"frames": []}')
     assert dataset_fingerprint(tmp_path) != fp
     assert build_plan(cfg).stage("scene").key != key
+
+
+def test_the_report_stage_is_keyed_by_the_report_code(tiny, monkeypatch):
+    import hashlib
+    from pathlib import Path
+
+    import pipelines.graph as graph
+
+    plan = build_plan(tiny)
+    source = Path(graph.__file__).with_name("report.py").read_bytes()
+    assert plan.stage("report").config["report_code"] == hashlib.sha256(source).hexdigest()[:16]
+    # another report module rewrites the report only: training and evaluation stay cached
+    monkeypatch.setattr(graph, "report_code_version", lambda: "another-report")
+    a, b = _keys(plan), _keys(build_plan(tiny))
+    assert b["report"] != a["report"]
+    assert all(b[n] == a[n] for n in a if n != "report")

@@ -117,3 +117,21 @@ def test_an_expert_that_got_no_points_has_a_zero_share():
     assert expert_shares(results) == {"expert0": 0.0, "expert1": 0.0, "expert2": 1.0}
     single = {"cost": {"points_by_component_per_image": {"dense.forward": 10.0, "dense.density": 10.0}}}
     assert expert_shares(single) == {}
+
+
+def test_a_mixtures_pruned_parameters_get_their_own_row():
+    from pipelines.report import model_record, table_markdown
+
+    def results(reachable=None):
+        metrics = {"psnr": {"mean": 30.0}, "ssim": {"mean": 0.9}, "lpips": {"mean": None},
+                   "nonzero_parameters": 4_890_000, "total_parameters": 10_000_000, "gflops_per_image": 3.0}
+        if reachable is not None:
+            metrics["nonzero_parameters_reachable"] = reachable
+        return {"metrics": metrics, "cost": {"points_by_component_per_image": {}}}
+
+    top1 = model_record("top1", "moe", results(1_980_000), 50.0, 250.0)
+    base = model_record("baseline", "baseline", results(), 40.0, 130.0)
+    assert top1["nonzero_reachable"] == 1_980_000 and base["nonzero_reachable"] is None
+    md = table_markdown([base, top1])
+    assert "| ‖w‖₀ ↓ | 4.89M | 4.89M |" in md
+    assert "| ‖w‖₀ read by the test rays (pruned) | n/a | 1.98M |" in md
