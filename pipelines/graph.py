@@ -109,10 +109,10 @@ def _sha(obj: Any) -> str:
 
 
 @functools.lru_cache(maxsize=None)
-def _source_hash(root: str) -> str:
+def _source_hash(root: str, patterns: tuple[str, ...] = KEY_SOURCES) -> str:
     h = hashlib.sha256()
     base = Path(root)
-    files = sorted({p for pattern in KEY_SOURCES for p in base.glob(pattern) if p.is_file()})
+    files = sorted({p for pattern in patterns for p in base.glob(pattern) if p.is_file()})
     for p in files:
         h.update(p.relative_to(base).as_posix().encode())
         h.update(b"\0")
@@ -138,13 +138,12 @@ def report_code_version() -> str:
     """A hash of ``pipelines/report.py``: part of the report stage's config, so a changed report
     is rewritten on the next run while every training and evaluation stage stays cached (the
     report module is not in :func:`code_version`, which keys every stage)."""
-    path = ROOT / "pipelines" / "report.py"
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "none"
+    return _source_hash(str(ROOT), ("pipelines/report.py",))
 
 
 # training settings that change how a stage reports, not what it computes: a stage run with
-# another checkpoint or logging interval is the same stage (a resumed run restores its RNG and
-# optimiser state, so where it checkpointed does not change the result)
+# another checkpoint or logging interval is the same stage (checked: a dense expert trained with
+# checkpoints every 50 or every 1000 steps ends bit-identical)
 KEY_NEUTRAL_TRAIN = ("checkpoint_every", "log_every", "progress")
 
 

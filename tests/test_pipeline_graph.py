@@ -125,15 +125,18 @@ def test_a_dataset_folder_scene_is_keyed_by_its_contents(tmp_path):
     assert build_plan(cfg).stage("scene").key != key
 
 
-def test_the_report_stage_is_keyed_by_the_report_code(tiny, monkeypatch):
-    import hashlib
-    from pathlib import Path
-
+def test_the_report_stage_is_keyed_by_the_report_code(tiny, monkeypatch, tmp_path):
     import pipelines.graph as graph
 
     plan = build_plan(tiny)
-    source = Path(graph.__file__).with_name("report.py").read_bytes()
-    assert plan.stage("report").config["report_code"] == hashlib.sha256(source).hexdigest()[:16]
+    assert plan.stage("report").config["report_code"] == graph.report_code_version()
+    # the hash follows the report module's contents
+    (tmp_path / "pipelines").mkdir()
+    hashes = []
+    for text in ("A = 1\n", "A = 2\n"):
+        (tmp_path / "pipelines" / "report.py").write_text(text)
+        hashes.append(graph._source_hash.__wrapped__(str(tmp_path), ("pipelines/report.py",)))
+    assert hashes[0] != hashes[1]
     # another report module rewrites the report only: training and evaluation stay cached
     monkeypatch.setattr(graph, "report_code_version", lambda: "another-report")
     a, b = _keys(plan), _keys(build_plan(tiny))
