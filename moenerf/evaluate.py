@@ -151,6 +151,7 @@ def evaluate_field(
             "ssim": _stats([r["ssim"] for r in per_image]),
             "lpips": _stats([r["lpips"] for r in per_image]),
             "lpips_unavailable_reason": lpips_reason,
+            "lpips_weights": getattr(lpips_model, "sources", None),  # which file(s) the score came from
             "ssim_unavailable_reason": None if min(H, W) >= SSIM_MIN_SIZE else f"images of {H}x{W} are smaller than the {SSIM_MIN_SIZE}x{SSIM_MIN_SIZE} SSIM window",
             "gflops_per_image": flops["total_flops"] / max(n_views, 1) / 1e9,
             "nonzero_parameters": nonzero["nonzero"],

@@ -35,6 +35,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from moenerf.metrics.lpips_weights import lpips_weights_fingerprint
+
 ROOT = Path(__file__).resolve().parents[1]
 KEY_SOURCES = ("moenerf/**/*.py", "pipelines/stages.py")
 SCENE, REPORT = "scene", "report"
@@ -249,16 +251,19 @@ def build_plan(cfg: dict[str, Any]) -> Plan:
                                          f"as many extra steps as the MoE finetune takes"}))
 
     eval_cfg = _no_none({k: v for k, v in cfg["eval"].items() if k != "experts"})
+    # which LPIPS weights a score would use (or none): an evaluation recorded with lpips null
+    # runs again once weights are installed, and other weights give another key
+    lpips_key = lpips_weights_fingerprint(eval_cfg.get("lpips_weights"))
     models: list[dict[str, Any]] = []
     if cfg["eval"].get("experts", True):
         for i, name in enumerate(experts):
             budget = {"pretrain_steps": pre_steps, "total_steps": pre_steps, "capacity_factor": float(expert["capacity_factors"][i])}
-            ev = add(f"evaluate/expert{i}", "evaluate", {"model": f"expert{i}", "eval": eval_cfg, "load": load, "budget": budget},
-                     [SCENE, name])
+            ev = add(f"evaluate/expert{i}", "evaluate", {"model": f"expert{i}", "eval": eval_cfg, "load": load, "budget": budget,
+                                                            "lpips": lpips_key}, [SCENE, name])
             models.append({"label": f"expert{i}", "role": "expert", "evaluate": ev.name, "train": [name]})
     for label, train_stage, budget in trained:
-        ev = add(f"evaluate/{label}", "evaluate", {"model": label, "eval": eval_cfg, "load": load, "budget": budget},
-                 [SCENE, train_stage])
+        ev = add(f"evaluate/{label}", "evaluate", {"model": label, "eval": eval_cfg, "load": load, "budget": budget,
+                                                               "lpips": lpips_key}, [SCENE, train_stage])
         pre = [experts[-1]] if label == "baseline" else list(experts)
         role = "baseline" if label == "baseline" else ("ensemble" if label == "ensemble" else "moe")
         models.append({"label": label, "role": role, "evaluate": ev.name, "train": [*pre, train_stage]})

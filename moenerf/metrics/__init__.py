@@ -1,22 +1,37 @@
 """Image metrics (PSNR, SSIM, LPIPS-alex v0.1) and model-size accounting (||w||_0).
 
 FLOPs are counted as the model runs, in :mod:`moenerf.cost`.
+
+The names below load on first use (PEP 562): :mod:`moenerf.metrics.lpips_weights` is
+torch-free and imported by the pipeline planner, which must not pull torch in through
+this package's ``__init__``.
 """
 
-from moenerf.metrics.image import IMAGE_METRIC_PROTOCOL, SSIM_KWARGS, image_metrics, psnr, ssim
-from moenerf.metrics.lpips import LPIPS, LPIPSUnavailable, load_lpips, lpips_or_none
-from moenerf.metrics.params import PARAMETER_CONVENTION, count_nonzero
+from __future__ import annotations
 
-__all__ = [
-    "IMAGE_METRIC_PROTOCOL",
-    "SSIM_KWARGS",
-    "image_metrics",
-    "psnr",
-    "ssim",
-    "LPIPS",
-    "LPIPSUnavailable",
-    "load_lpips",
-    "lpips_or_none",
-    "PARAMETER_CONVENTION",
-    "count_nonzero",
-]
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "IMAGE_METRIC_PROTOCOL": "moenerf.metrics.image",
+    "SSIM_KWARGS": "moenerf.metrics.image",
+    "image_metrics": "moenerf.metrics.image",
+    "psnr": "moenerf.metrics.image",
+    "ssim": "moenerf.metrics.image",
+    "LPIPS": "moenerf.metrics.lpips",
+    "LPIPSUnavailable": "moenerf.metrics.lpips_weights",
+    "load_lpips": "moenerf.metrics.lpips",
+    "lpips_or_none": "moenerf.metrics.lpips",
+    "PARAMETER_CONVENTION": "moenerf.metrics.params",
+    "count_nonzero": "moenerf.metrics.params",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'moenerf.metrics' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
