@@ -10,7 +10,10 @@ import pytest
 import torch
 
 from moenerf.cameras import rays_from_poses
-from moenerf.data.blender import DatasetError, aabb_from_cameras, load_blender, write_blender
+from moenerf.data.blender import load_blender
+from moenerf.data.blender_writer import write_blender
+from moenerf.data.errors import DatasetError
+from moenerf.data.poses import aabb_from_cameras
 from moenerf.data.images import read_image, write_image
 from moenerf.data.simulate.cameras import look_at
 

@@ -1,7 +1,36 @@
-"""Scenes: the in-memory Scene, OpenImageIO image I/O, the Blender-format
-loader and writer, and the scene simulator."""
+"""Scenes: the in-memory Scene, OpenImageIO image I/O, the dataset formats (Blender, NSVF,
+LLFF: a reader and a writer each, sharing ``poses`` and ``compositing``), and the simulator.
 
-from moenerf.data.scene import Scene, Split
-from moenerf.data.blender import DatasetError, load_blender, write_blender
+``load_scene(path)`` reads any of the formats, found by what the folder holds
+(:mod:`moenerf.data.formats`).  Names load on first use (PEP 562) so that the torch-free
+parts (format detection, used by the pipeline's planner) import without torch.
+"""
 
-__all__ = ["Scene", "Split", "DatasetError", "load_blender", "write_blender"]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "Scene": "moenerf.data.scene",
+    "Split": "moenerf.data.scene",
+    "DatasetError": "moenerf.data.errors",
+    "load_blender": "moenerf.data.blender",
+    "write_blender": "moenerf.data.blender_writer",
+    "load_nsvf": "moenerf.data.nsvf",
+    "write_nsvf": "moenerf.data.nsvf_writer",
+    "load_llff": "moenerf.data.llff",
+    "write_llff": "moenerf.data.llff_writer",
+    "load_scene": "moenerf.data.formats",
+    "detect_format": "moenerf.data.formats",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'moenerf.data' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value

@@ -1,4 +1,7 @@
-"""The NeRF Blender (NeRF-synthetic) dataset format: loader and writer.
+"""The NeRF Blender (NeRF-synthetic) dataset format: the reader.
+
+Poses are checked by :mod:`moenerf.data.poses`, pixels composited by
+:mod:`moenerf.data.compositing`, and the writer is :mod:`moenerf.data.blender_writer`.
 
 Layout of a scene folder::
 
@@ -20,133 +23,31 @@ Choices made here (documented because datasets in the wild differ):
 - near/far: an explicit argument wins, then the JSON's ``near``/``far``, then
   the Blender convention 2.0 / 6.0.
 - Scene box: the JSON's ``aabb`` when present, else :func:`aabb_from_cameras`.
-- Alpha is straight: ``rgb * a + background * (1 - a)``.  Downscaling averages
-  ``k x k`` blocks of premultiplied colour and of alpha, then composites, which
-  equals compositing at full resolution and then averaging.
+- Alpha is straight (see :mod:`moenerf.data.compositing`).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from moenerf.data.images import ImageReadError, read_image, write_image
+from moenerf.data.blender_writer import write_blender  # noqa: F401  (the format's other half, re-exported)
+from moenerf.data.compositing import BACKGROUNDS, check_background, check_downscale, composite
+from moenerf.data.compositing import to_rgba as _to_rgba
+from moenerf.data.errors import DatasetError  # noqa: F401  (re-exported: callers catch it from here)
+from moenerf.data.errors import fail as _fail
+from moenerf.data.images import ImageReadError, read_image
+from moenerf.data.poses import aabb_from_cameras, check_pose
 from moenerf.data.scene import Scene, Split
 
 DEFAULT_NEAR, DEFAULT_FAR = 2.0, 6.0
 REQUIRED_SPLITS = ("train", "test")
-BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
 _IMAGE_SUFFIXES = (".png", ".exr")
-_RIGID_TOL = 1e-3
-
-
-class DatasetError(ValueError):
-    """Bad data in a dataset folder.  The message is one line naming the file (and frame)."""
-
-
-def _one_line(message: str) -> str:
-    return " ".join(str(message).split())
-
-
-def _fail(message: str) -> DatasetError:
-    return DatasetError(_one_line(message))
-
-
-# ----------------------------------------------------------------------------- poses
-
-
-def check_pose(matrix, where: str) -> np.ndarray:
-    """Validate one ``transform_matrix``: a finite rigid 4x4 camera-to-world.  Returns float64 [4, 4]."""
-    try:
-        pose = np.asarray(matrix, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise _fail(f"{where}: transform_matrix is not a 4x4 array of numbers") from None
-    if pose.shape != (4, 4):
-        raise _fail(f"{where}: transform_matrix must be 4x4, got shape {pose.shape}")
-    if not np.all(np.isfinite(pose)):
-        raise _fail(f"{where}: transform_matrix has non-finite entries")
-    if np.abs(pose[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-6:
-        raise _fail(f"{where}: transform_matrix last row must be [0, 0, 0, 1], got {pose[3].tolist()}")
-    rot = pose[:3, :3]
-    ortho_err = float(np.abs(rot.T @ rot - np.eye(3)).max())
-    if ortho_err > _RIGID_TOL:
-        raise _fail(f"{where}: transform_matrix rotation is not orthonormal (max |R^T R - I| = {ortho_err:.3g})")
-    det = float(np.linalg.det(rot))
-    if abs(det - 1.0) > _RIGID_TOL:
-        raise _fail(f"{where}: transform_matrix rotation has determinant {det:.4g}, expected +1 (a reflection?)")
-    return pose
-
-
-def aabb_from_cameras(c2w: np.ndarray, camera_angle_x: float, width: int, height: int) -> np.ndarray:
-    """Scene box derived from the cameras alone: [2, 3] float64.
-
-    Rule: the centre is the point closest (least squares) to every camera's
-    optical axis -- where the cameras look; the half-size is the median over
-    cameras of ``distance_to_centre * tan(half of the narrower field of view)``,
-    the half-width of what a camera frames at the centre's depth.  An object
-    framed by all the cameras fits inside.  For the standard layout (cameras on
-    a sphere of radius ~4, ``camera_angle_x`` ~0.69) this gives about
-    [-1.45, 1.45]^3, the usual [-1.5, 1.5]^3 box.  When the optical axes are
-    (nearly) parallel there is no look-at point; the centre is then put on the
-    mean axis at the Blender-convention mid depth (4.0).
-    """
-    c2w = np.asarray(c2w, dtype=np.float64)
-    origins = c2w[:, :3, 3]
-    axes = -c2w[:, :3, 2]
-    axes = axes / np.linalg.norm(axes, axis=-1, keepdims=True)
-    # Least squares: sum_i (I - a_i a_i^T) (c - o_i) = 0.
-    proj = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]
-    lhs = proj.sum(axis=0)
-    rhs = np.einsum("nij,nj->i", proj, origins)
-    eig = np.linalg.eigvalsh(lhs)
-    if eig[0] < 1e-3 * max(eig[-1], 1e-12):
-        centre = origins.mean(axis=0) + axes.mean(axis=0) * 0.5 * (DEFAULT_NEAR + DEFAULT_FAR)
-    else:
-        centre = np.linalg.solve(lhs, rhs)
-    half_fov_x = 0.5 * camera_angle_x
-    half_fov_y = math.atan(math.tan(half_fov_x) * height / width)
-    tan_half = math.tan(min(half_fov_x, half_fov_y))
-    depth = np.einsum("ni,ni->n", centre[None] - origins, axes)
-    half = float(np.median(np.abs(depth))) * tan_half
-    return np.stack([centre - half, centre + half])
-
-
-# ----------------------------------------------------------------------------- images
-
-
-def _to_rgba(pixels: np.ndarray) -> np.ndarray:
-    """[H, W, C] with C in {1, 2, 3, 4} -> straight-alpha RGBA [H, W, 4]."""
-    channels = pixels.shape[2]
-    if channels == 1:
-        return np.concatenate([np.repeat(pixels, 3, axis=2), np.ones_like(pixels)], axis=2)
-    if channels == 2:
-        return np.concatenate([np.repeat(pixels[..., :1], 3, axis=2), pixels[..., 1:]], axis=2)
-    if channels == 3:
-        return np.concatenate([pixels, np.ones_like(pixels[..., :1])], axis=2)
-    return pixels[..., :4]
-
-
-def composite(rgba: np.ndarray, background, downscale: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Straight-alpha RGBA [H, W, 4] -> (rgb on background [H/k, W/k, 3], alpha [H/k, W/k]).
-
-    Downscaling averages premultiplied colour and alpha over k x k blocks (area
-    filter), so the result equals compositing first and averaging after.
-    """
-    rgba = np.clip(np.asarray(rgba, dtype=np.float32), 0.0, 1.0)
-    alpha = rgba[..., 3:4]
-    premult = rgba[..., :3] * alpha
-    if downscale > 1:
-        h, w = rgba.shape[0] // downscale, rgba.shape[1] // downscale
-        premult = premult.reshape(h, downscale, w, downscale, 3).mean(axis=(1, 3))
-        alpha = alpha.reshape(h, downscale, w, downscale, 1).mean(axis=(1, 3))
-    bg = np.asarray(background, dtype=np.float32)
-    rgb = premult + bg * (1.0 - alpha)
-    return np.clip(rgb, 0.0, 1.0).astype(np.float32), alpha[..., 0].astype(np.float32)
 
 
 def _frame_image_path(root: Path, file_path: str) -> Path:
@@ -279,10 +180,8 @@ def load_blender(
     near/far and the scene box.
     """
     root = Path(root)
-    if background not in BACKGROUNDS:
-        raise ValueError(f"background must be one of {sorted(BACKGROUNDS)}, got {background!r}")
-    if isinstance(downscale, bool) or not isinstance(downscale, int) or downscale < 1:
-        raise ValueError(f"downscale must be a positive integer, got {downscale!r}")
+    check_background(background)
+    check_downscale(downscale)
     if isinstance(splits, str):
         splits = (splits,)
     if not root.is_dir():
@@ -328,7 +227,8 @@ def load_blender(
     else:
         ref_name = "train" if "train" in loaded else next(iter(loaded))
         ref = loaded[ref_name]
-        aabb = aabb_from_cameras(np.stack(ref["poses"]), ref["angle"], ref["size"][1], ref["size"][0])
+        aabb = aabb_from_cameras(np.stack(ref["poses"]), ref["angle"], ref["size"][1], ref["size"][0],
+                                 fallback_depth=0.5 * (DEFAULT_NEAR + DEFAULT_FAR))
         aabb_source = f"cameras ({ref_name})"
 
     meta = {
@@ -371,73 +271,3 @@ def _parse_aabb(value, path: Path) -> np.ndarray:
     if not np.all(box[1] > box[0]):
         raise _fail(f"{path}: 'aabb' max corner must exceed the min corner, got {box.tolist()}")
     return box
-
-
-# ----------------------------------------------------------------------------- writer
-
-
-def _as_numpy(x, dtype) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x, dtype=dtype)
-
-
-def write_blender(
-    root: str | Path,
-    splits: Mapping[str, Mapping],
-    camera_angle_x: float,
-    aabb=None,
-    near: float | None = None,
-    far: float | None = None,
-    extra_meta: Mapping | None = None,
-    bits: int = 8,
-) -> Path:
-    """Write a Blender-format folder.
-
-    splits: ``{name: {"images_rgba": [N, H, W, 4] float straight alpha in [0, 1],
-    "c2w": [N, 4, 4] OpenGL camera-to-world, "names": optional list of N file stems}}``.
-    A split with zero frames is not written (the loader treats a missing val as empty).
-    Images go to ``root/<split>/<name>.png`` (``r_<i>`` by default) as ``bits``-bit PNG;
-    ``file_path`` is ``./<split>/<name>``.  ``aabb``, ``near``, ``far`` and ``extra_meta``
-    are written into every JSON.  Returns ``root``.
-    """
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    header: dict = {"camera_angle_x": float(camera_angle_x)}
-    if near is not None:
-        header["near"] = float(near)
-    if far is not None:
-        header["far"] = float(far)
-    if aabb is not None:
-        box = _as_numpy(aabb, np.float64)
-        if box.shape != (2, 3):
-            raise ValueError(f"aabb must have shape [2, 3], got {box.shape}")
-        header["aabb"] = box.tolist()
-    for key, value in (extra_meta or {}).items():
-        if key in ("frames", "camera_angle_x"):
-            raise ValueError(f"extra_meta may not override {key!r}")
-        header[key] = value
-    for split, data in splits.items():
-        images = _as_numpy(data["images_rgba"], np.float32)
-        poses = _as_numpy(data["c2w"], np.float64)
-        if images.ndim != 4 or images.shape[-1] != 4:
-            raise ValueError(f"split {split!r}: images_rgba must be [N, H, W, 4], got {images.shape}")
-        if poses.shape != (images.shape[0], 4, 4):
-            raise ValueError(f"split {split!r}: c2w must be [{images.shape[0]}, 4, 4], got {poses.shape}")
-        names = list(data.get("names") or [f"r_{i}" for i in range(images.shape[0])])
-        if len(names) != images.shape[0]:
-            raise ValueError(f"split {split!r}: {len(names)} names for {images.shape[0]} images")
-        if images.shape[0] == 0:
-            # No file at all rather than an empty one: the loader reads a missing
-            # val as empty and a stale file from an earlier run must not survive.
-            (root / f"transforms_{split}.json").unlink(missing_ok=True)
-            continue
-        frames = []
-        for name, image, pose in zip(names, images, poses):
-            check_pose(pose, f"split {split!r} frame {name!r}")
-            write_image(root / split / f"{name}.png", image, bits=bits)
-            frames.append({"file_path": f"./{split}/{name}", "rotation": 0.0, "transform_matrix": pose.tolist()})
-        with open(root / f"transforms_{split}.json", "w", encoding="utf-8") as f:
-            json.dump({**header, "frames": frames}, f, indent=2)
-            f.write("\n")
-    return root

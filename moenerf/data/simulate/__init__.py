@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from moenerf.data.blender import write_blender
+from moenerf.data.blender_writer import write_blender
 from moenerf.data.simulate.cameras import focal_length, split_poses
 from moenerf.data.simulate.render import compile_scene, near_far, render_view
 from moenerf.data.simulate.spec import SceneSpec, SpecError, parse_spec
