@@ -1,6 +1,7 @@
 """Command line: ``python -m moenerf`` (or the ``moenerf`` console script).
 
-    moenerf simulate SCENE --out DIR            write a simulated scene as a Blender-format dataset
+    moenerf simulate SCENE --out DIR [--format blender|nsvf|llff]
+                                                write a simulated scene as a dataset folder
     moenerf fit DIR --expert dense --out RUN    train one expert, evaluate it, write RUN/results.json
     moenerf fit DIR --moe RUN1,RUN2,RUN3 --top-k 2 --out RUN
                                                 finetune a mixture of pretrained experts jointly
@@ -60,10 +61,10 @@ def _eval_config(args) -> "Any":
     return cfg
 
 
-def _load_scene(data: str, background: str, downscale: int):
-    from moenerf.data.blender import load_blender
+def _load_scene(data: str, background: str, downscale: int, format: str | None = None, ndc: bool | None = None):
+    from moenerf.data.formats import load_scene
 
-    return load_blender(data, background=background, downscale=downscale)
+    return load_scene(data, format=format, background=background, downscale=downscale, ndc=ndc)
 
 
 def cmd_simulate(args) -> int:
@@ -71,7 +72,7 @@ def cmd_simulate(args) -> int:
 
     t0 = time.perf_counter()
     out = simulate(args.scene, args.out, num_train=args.num_train, num_val=args.num_val, num_test=args.num_test,
-                   resolution=args.resolution, supersample=args.supersample)
+                   resolution=args.resolution, supersample=args.supersample, format=args.format)
     print(f"wrote {out} in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -104,7 +105,8 @@ def cmd_fit(args) -> int:
     from moenerf.train import config_dict, train_field
 
     torch.manual_seed(args.seed or 0)
-    scene = _load_scene(args.data, args.background, args.downscale)
+    ndc = False if args.no_ndc else None
+    scene = _load_scene(args.data, args.background, args.downscale, args.format, ndc)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.moe:
@@ -116,7 +118,7 @@ def cmd_fit(args) -> int:
     field = field.to(args.device)
     train_cfg, eval_cfg = _train_config(args), _eval_config(args)
     run_config = {"data": str(Path(args.data)), "background": args.background, "downscale": args.downscale,
-                  **what, "train": config_dict(train_cfg), "eval": vars(eval_cfg)}
+                  "format": scene.meta.get("source"), "ndc": ndc, **what, "train": config_dict(train_cfg), "eval": vars(eval_cfg)}
     (out / RUN_CONFIG).write_text(json.dumps(run_config, indent=2))
     result = train_field(field, scene, train_cfg, out_dir=out)
     occupancy = result.occupancy.state_dict() if result.occupancy is not None else None
@@ -140,7 +142,8 @@ def cmd_evaluate(args) -> int:
         raise FileNotFoundError(f"{run} is not a run folder: {RUN_CONFIG} is missing")
     run_config = json.loads(config_path.read_text())
     field, extra = load_checkpoint(run / FIELD_CHECKPOINT, args.device)
-    scene = _load_scene(args.data or run_config["data"], run_config["background"], run_config["downscale"])
+    scene = _load_scene(args.data or run_config["data"], run_config["background"], run_config["downscale"],
+                        run_config.get("format"), run_config.get("ndc"))
     eval_cfg = EvalConfig(**run_config.get("eval", {}))
     if args.eval_max_images is not None:
         eval_cfg.max_images = args.eval_max_images
@@ -158,7 +161,7 @@ def cmd_demo(args) -> int:
     data = base / "data" / args.scene
     if not (data / "transforms_train.json").is_file():
         cmd_simulate(argparse.Namespace(scene=args.scene, out=str(data), num_train=None, num_val=None, num_test=None,
-                                        resolution=None, supersample=None))
+                                        resolution=None, supersample=None, format="blender"))
     fit_args = build_parser().parse_args(["fit", str(data), "--expert", args.expert, "--out", str(base / "runs" / f"{args.scene}-{args.expert}")]
                                          + (["--steps", str(args.steps)] if args.steps else []))
     return cmd_fit(fit_args)
@@ -201,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="moenerf", description="Boost a grid NeRF with a mixture of experts.")
     sub = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("simulate", help="write a simulated scene as a Blender-format dataset")
+    s = sub.add_parser("simulate", help="write a simulated scene as a dataset folder (Blender, NSVF or LLFF)")
     s.add_argument("scene", help="a built-in scene name (conf/scene/NAME.yaml) or a scene YAML path")
     s.add_argument("--out", required=True)
     s.add_argument("--num-train", type=int)
@@ -209,6 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--num-test", type=int)
     s.add_argument("--resolution", type=int, help="image width and height in pixels")
     s.add_argument("--supersample", type=int, help="sub-pixel rays per axis for anti-aliasing")
+    s.add_argument("--format", default="blender", choices=["blender", "nsvf", "llff"],
+                   help="dataset format to write (llff: a forward-facing rig)")
     s.set_defaults(func=cmd_simulate)
 
     def common(q):
@@ -218,7 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--no-progress", action="store_true")
 
     f = sub.add_parser("fit", help="train one expert (or a mixture of experts) and evaluate it")
-    f.add_argument("data", help="a Blender-format dataset folder")
+    f.add_argument("data", help="a dataset folder: Blender, NSVF or LLFF (detected, or --format)")
+    f.add_argument("--format", choices=["blender", "nsvf", "llff"], help="the folder's format (default: detected)")
+    f.add_argument("--no-ndc", action="store_true", help="LLFF: train on world rays instead of NDC rays")
     f.add_argument("--out", required=True, help="run folder (resumes if it holds a checkpoint)")
     f.add_argument("--expert", default="dense", help="expert family: dense, tensorf, hash")
     f.add_argument("--set", action="append", metavar="KEY=VALUE", help="expert constructor argument (repeatable)")

@@ -438,8 +438,12 @@ def _validate_scene(cfg: dict) -> None:
         path = Path(scene["path"]).expanduser().resolve()
         if not path.is_dir():
             raise ConfigValidationError("scene.path", f"dataset folder {scene['path']!r} does not exist")
-        if not (path / "transforms_train.json").is_file():
-            raise ConfigValidationError("scene.path", f"{scene['path']!r} is not a Blender-format dataset (no transforms_train.json)")
+        from moenerf.data.formats import DatasetError, detect_format  # torch-free
+
+        try:
+            detect_format(path)
+        except DatasetError as exc:
+            raise ConfigValidationError("scene.path", str(exc)) from None
         scene["path"] = str(path)
         scene["simulator"] = None
     elif scene.get("simulator") is None:

@@ -254,9 +254,9 @@ def _prepare(ctx: StageContext) -> None:
 
 @functools.lru_cache(maxsize=2)
 def _load_scene_cached(path: str, background: str, downscale: int):
-    from moenerf.data.blender import load_blender
+    from moenerf.data.formats import load_scene  # Blender, NSVF or LLFF, detected from the folder
 
-    return load_blender(path, background=background, downscale=downscale)
+    return load_scene(path, background=background, downscale=downscale)
 
 
 def _scene(ctx: StageContext):

@@ -154,8 +154,12 @@ def resolve_dataset(data_root: Path, name: str, field: str = "dataset") -> Path:
         raise RequestInvalid(field, f"dataset {name!r} resolves outside the data root")
     if not target.is_dir():
         raise RequestInvalid(field, f"unknown dataset {name!r} (no such folder under the data root)")
-    if not (target / "transforms_train.json").is_file():
-        raise RequestInvalid(field, f"dataset {name!r} is not a Blender-format folder (no transforms_train.json)")
+    from moenerf.data.formats import DatasetError, detect_format  # torch-free: Blender, NSVF or LLFF
+
+    try:
+        detect_format(target)
+    except DatasetError:
+        raise RequestInvalid(field, f"dataset {name!r} is not a dataset folder (Blender, NSVF or LLFF)") from None
     return target
 
 

@@ -90,7 +90,7 @@ def test_bad_overrides_name_the_field_and_the_reason(overrides, field, words):
 
 def test_a_dataset_folder_is_a_scene(tmp_path):
     (tmp_path / "lego").mkdir()
-    assert _error(["scene=folder", f"scene.path={tmp_path}"]).reason.endswith("(no transforms_train.json)")
+    assert "not a dataset folder of a known format" in _error(["scene=folder", f"scene.path={tmp_path}"]).reason
     (tmp_path / "lego" / "transforms_train.json").write_text("{}")
     for overrides in (["scene=folder", f"scene.path={tmp_path / 'lego'}"], [f"scene.path={tmp_path / 'lego'}"]):
         cfg = compose_config(overrides)

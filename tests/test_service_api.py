@@ -280,7 +280,7 @@ def test_datasets_are_names_under_the_data_root(client, settings, tmp_path):
     os.symlink(outside, settings.datasets_root / "escape")
     (settings.datasets_root / "empty").mkdir()
     for name, reason in [("../outside/secret", "'..'"), (str(outside), "absolute"), ("escape", "outside the data root"),
-                         ("nosuch", "unknown dataset"), ("empty", "not a Blender-format"), ("a b", "letters")]:
+                         ("nosuch", "unknown dataset"), ("empty", "not a dataset folder"), ("a b", "letters")]:
         r = submit(client, body={"dataset": name})
         assert r.status_code == 422, name
         assert r.json()["detail"][0]["field"] == "dataset" and reason in r.json()["detail"][0]["msg"], name

@@ -98,3 +98,26 @@ def aabb_from_cameras(c2w: np.ndarray, camera_angle_x: float, width: int, height
     depth = np.einsum("ni,ni->n", centre[None] - origins, axes)
     half = float(np.median(np.abs(depth))) * tan_half
     return np.stack([centre - half, centre + half])
+
+
+def bounds_around_box(aabb: np.ndarray, camera_positions: np.ndarray) -> tuple[float, float]:
+    """Ray-depth bounds enclosing the box from every camera: a sphere around the box (the
+    simulator's rule, so a folder read in any format samples the same points)."""
+    aabb = np.asarray(aabb, dtype=np.float64)
+    centre = 0.5 * (aabb[0] + aabb[1])
+    radius = 0.5 * float(np.linalg.norm(aabb[1] - aabb[0]))
+    dist = np.linalg.norm(np.asarray(camera_positions, dtype=np.float64) - centre, axis=-1)
+    return max(float(dist.min()) - radius, 0.05), float(dist.max()) + radius
+
+
+def parse_aabb(value, where: str) -> np.ndarray:
+    """[[xmin, ymin, zmin], [xmax, ymax, zmax]] (or 6 numbers) -> float64 [2, 3], finite, max > min."""
+    try:
+        box = np.asarray(value, dtype=np.float64).reshape(2, 3)
+    except (TypeError, ValueError):
+        box = None
+    if box is None or not np.all(np.isfinite(box)):
+        raise fail(f"{where}: the scene box must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] of finite numbers")
+    if not np.all(box[1] > box[0]):
+        raise fail(f"{where}: the scene box's max corner must exceed its min corner, got {box.tolist()}")
+    return box

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from moenerf.cameras import rays_from_poses
+from moenerf.cameras import ndc_rays, rays_from_poses
 
 
 @dataclass
@@ -19,6 +19,9 @@ class Split:
     c2w:     [N, 4, 4]    camera-to-world, OpenGL axes (x right, y up, looking down -z)
     focal:   pixels; the principal point is the image centre
     names:   the frames' ``file_path`` entries, for error messages and render file names
+    principal: (cx, cy) in pixels; None is the image centre
+    ndc_near:  None: rays in world space; a number: rays in NDC space with that near plane
+               (forward-facing LLFF scenes; the scene's box is then the NDC box)
     """
 
     images: Tensor
@@ -26,6 +29,8 @@ class Split:
     c2w: Tensor
     focal: float
     names: list[str]
+    principal: tuple[float, float] | None = None
+    ndc_near: float | None = None
 
     @property
     def num_images(self) -> int:
@@ -41,7 +46,10 @@ class Split:
 
     def rays(self) -> tuple[Tensor, Tensor]:
         """All rays of the split: origins and unit directions, [N, H*W, 3] each."""
-        return rays_from_poses(self.c2w, self.height, self.width, self.focal)
+        origins, dirs = rays_from_poses(self.c2w, self.height, self.width, self.focal, self.principal)
+        if self.ndc_near is not None:
+            origins, dirs = ndc_rays(origins, dirs, self.height, self.width, self.focal, self.ndc_near)
+        return origins, dirs
 
 
 @dataclass

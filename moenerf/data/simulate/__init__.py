@@ -1,12 +1,15 @@
-"""The scene simulator: YAML scene specs -> exact ray-cast ground truth in the Blender format.
+"""The scene simulator: YAML scene specs -> exact ray-cast ground truth in a dataset format.
 
 ``simulate("diffuse", out_dir)`` renders a built-in scene; a path to a YAML
 file of the same schema (see ``spec``) or a mapping works too.  Built-in
 scenes are ``conf/scene/<name>.yaml`` in the repository (the parent folder of
 the ``moenerf`` package), plus any folder named by the environment variable
-``MOENERF_SCENE_DIR`` (searched first).  Output is written through
-``moenerf.data.blender.write_blender`` with ``aabb``, ``near`` and ``far``
-metadata, so loading it exercises the same loader as a real dataset.
+``MOENERF_SCENE_DIR`` (searched first).  Output is written through the
+format's writer -- Blender (``write_blender``, with ``aabb``, ``near`` and ``far``
+metadata), NSVF (``write_nsvf``: the same cameras, OpenCV poses, ``bbox.txt``) or LLFF
+(``write_llff``: a forward-facing rig, images composited on white, per-view depth bounds
+of the scene box) -- so loading it exercises the same loader as a real dataset.  NSVF and
+LLFF folders also get ``simulator.json`` (the spec and the settings used).
 """
 
 from __future__ import annotations
@@ -16,17 +19,24 @@ from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 
+import json
+
 import numpy as np
 import yaml
 
 from moenerf.data.blender_writer import write_blender
-from moenerf.data.simulate.cameras import focal_length, split_poses
+from moenerf.data.compositing import BACKGROUNDS, composite
+from moenerf.data.llff_writer import write_llff
+from moenerf.data.nsvf_writer import write_nsvf
+from moenerf.data.simulate.cameras import focal_length, forward_facing_poses, split_poses, view_depth_bounds
 from moenerf.data.simulate.render import compile_scene, near_far, render_view
 from moenerf.data.simulate.spec import SceneSpec, SpecError, parse_spec
 
-__all__ = ["simulate", "load_spec", "builtin_scenes", "scene_dirs", "SceneSpec", "SpecError"]
+__all__ = ["simulate", "simulated_poses", "load_spec", "builtin_scenes", "scene_dirs", "SceneSpec", "SpecError",
+           "SIM_FORMATS"]
 
 SPLITS = ("train", "val", "test")
+SIM_FORMATS = ("blender", "nsvf", "llff")
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 SCENE_DIR_ENV = "MOENERF_SCENE_DIR"
 
@@ -101,12 +111,17 @@ def simulate(
     resolution: int | tuple[int, int] | None = None,
     supersample: int | None = None,
     progress: bool = False,
+    format: str = "blender",
 ) -> Path:
-    """Render a scene's train/val/test views into a Blender-format folder; returns ``out_dir``.
+    """Render a scene's views into a dataset folder of ``format``; returns ``out_dir``.
 
     Overrides replace the spec's camera counts, resolution (``N`` or ``(W, H)``)
-    and supersampling.  Deterministic: the same spec gives the same bytes.
+    and supersampling.  Deterministic: the same spec gives the same bytes.  Blender and
+    NSVF get the spec's train/val/test views on its spherical band; LLFF gets
+    ``train + test`` forward-facing views (its loader holds out every 8th for testing).
     """
+    if format not in SIM_FORMATS:
+        raise ValueError(f"format must be one of {', '.join(SIM_FORMATS)}, got {format!r}")
     spec = load_spec(spec_or_name_or_path)
     rig = spec.cameras
     overrides = {"train": num_train, "val": num_val, "test": num_test}
@@ -126,28 +141,41 @@ def simulate(
 
     scene = compile_scene(spec)
     focal = focal_length(rig)
-    poses = {split: split_poses(rig, split) for split in SPLITS}
+    poses = simulated_poses(rig, format)
     splits = {}
-    views = [(split, pose) for split in SPLITS for pose in poses[split]]
+    views = [(split, pose) for split in poses for pose in poses[split]]
     iterator = views
     if progress:
         from tqdm import tqdm
 
         iterator = tqdm(views, desc=f"simulate {spec.name}", unit="view")
-    images: dict[str, list[np.ndarray]] = {split: [] for split in SPLITS}
+    images: dict[str, list[np.ndarray]] = {split: [] for split in poses}
     for split, pose in iterator:
         images[split].append(render_view(scene, pose, rig.width, rig.height, focal, samples))
-    for split in SPLITS:
+    for split in poses:
         stack = np.stack(images[split]) if images[split] else np.zeros((0, rig.height, rig.width, 4), np.float32)
         splits[split] = {"images_rgba": stack, "c2w": poses[split]}
-    all_positions = np.concatenate([poses[s][:, :3, 3] for s in SPLITS if len(poses[s])] or [np.zeros((1, 3))])
+    all_positions = np.concatenate([poses[s][:, :3, 3] for s in poses if len(poses[s])] or [np.zeros((1, 3))])
     near, far = near_far(scene.aabb, all_positions)
-    meta = {
-        "simulator": {
-            "name": spec.name,
-            "spec": spec.raw,
-            "used": {"train": rig.train, "val": rig.val, "test": rig.test, "width": rig.width,
-                     "height": rig.height, "supersample": samples},
-        }
-    }
-    return write_blender(out_dir, splits, rig.camera_angle_x, aabb=scene.aabb, near=near, far=far, extra_meta=meta)
+    used = {"train": rig.train, "val": rig.val, "test": rig.test, "width": rig.width, "height": rig.height,
+            "supersample": samples, "format": format}
+    meta = {"simulator": {"name": spec.name, "spec": spec.raw, "used": used}}
+    if format == "blender":
+        return write_blender(out_dir, splits, rig.camera_angle_x, aabb=scene.aabb, near=near, far=far, extra_meta=meta)
+    if format == "nsvf":
+        out = write_nsvf(out_dir, splits, focal, rig.width, rig.height, aabb=scene.aabb)
+    else:
+        views_rgba = splits["views"]
+        rgb = np.stack([composite(v, BACKGROUNDS["white"])[0] for v in views_rgba["images_rgba"]])
+        bounds = view_depth_bounds(views_rgba["c2w"], scene.aabb)
+        out = write_llff(out_dir, rgb, views_rgba["c2w"], focal, bounds)
+    (Path(out) / "simulator.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return Path(out)
+
+
+def simulated_poses(rig, format: str = "blender") -> dict[str, np.ndarray]:
+    """The simulator's cameras for ``format``: ``{split: [N, 4, 4]}`` OpenGL c2w (Blender, NSVF),
+    or ``{"views": ...}`` -- all LLFF views in file order (``rig.train + rig.test`` of them)."""
+    if format == "llff":
+        return {"views": forward_facing_poses(rig, rig.train + rig.test)}
+    return {split: split_poses(rig, split) for split in SPLITS}

@@ -63,3 +63,36 @@ def focal_length(rig: CameraRig, width: int | None = None) -> float:
     """Pixels: 0.5 * W / tan(0.5 * camera_angle_x), as the Blender loader computes it."""
     width = rig.width if width is None else width
     return 0.5 * width / math.tan(0.5 * rig.camera_angle_x)
+
+
+# Forward-facing rig (LLFF): camera centres on a disc this wide (a fraction of the rig radius)
+# in the plane facing the target, all with the centre camera's orientation -- a hand-held capture
+# of a scene in front of the camera, as LLFF's scenes are.
+FORWARD_SPREAD = 0.125
+
+
+def forward_facing_poses(rig: CameraRig, count: int, spread: float = FORWARD_SPREAD) -> np.ndarray:
+    """``count`` parallel cameras [N, 4, 4] (OpenGL c2w) on a sunflower disc of radius
+    ``spread * rig.radius`` around the point at ``rig.radius`` from the target, at the middle
+    of the rig's elevation band, all looking along the centre camera's axis."""
+    elevation = math.radians(0.5 * (rig.elevation[0] + rig.elevation[1]))
+    direction = np.array([math.cos(elevation), 0.0, math.sin(elevation)])
+    target = np.asarray(rig.target, dtype=np.float64)
+    centre = look_at((target + rig.radius * direction)[None], target)[0]
+    i = np.arange(count, dtype=np.float64)
+    r = spread * rig.radius * np.sqrt((i + 0.5) / max(count, 1))
+    a = i * GOLDEN_ANGLE
+    offsets = r[:, None] * (np.cos(a)[:, None] * centre[None, :3, 0] + np.sin(a)[:, None] * centre[None, :3, 1])
+    c2w = np.repeat(centre[None], count, axis=0)
+    c2w[:, :3, 3] += offsets
+    return c2w
+
+
+def view_depth_bounds(c2w: np.ndarray, aabb: np.ndarray) -> np.ndarray:
+    """Per view [N, 2]: the nearest and farthest depth (along the optical axis) of the box's
+    corners -- what LLFF's bounds hold, from the scene's own extent instead of SfM points."""
+    lo, hi = np.asarray(aabb, dtype=np.float64)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    depth = np.einsum("nkc,nc->nk", corners[None] - c2w[:, None, :3, 3], -c2w[:, :3, 2])
+    near = np.maximum(depth.min(axis=1), 0.05 * depth.max(axis=1))  # a camera inside the box: clamp
+    return np.stack([near, depth.max(axis=1)], axis=1)
