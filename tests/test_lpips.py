@@ -269,3 +269,48 @@ def test_real_lpips_is_symmetric_and_positive():
     # More noise, farther away.
     c = np.clip(a + 0.3 * rng.standard_normal(a.shape), 0, 1)
     assert lpips_or_none(a, c, model) > dab
+
+
+# ---- (7) no import circle among the metric and data modules -------------------------------------------
+def _module_imports(package_dir, package: str) -> dict[str, set[str]]:
+    """module -> the modules of ``package`` it imports (anywhere in the file, lazily or not)."""
+    import ast
+    from pathlib import Path
+
+    graph: dict[str, set[str]] = {}
+    for path in Path(package_dir).glob("*.py"):
+        name = f"{package}.{path.stem}" if path.stem != "__init__" else package
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith(package + "."):
+                deps.add(node.module)
+            elif isinstance(node, ast.Import):
+                deps |= {a.name for a in node.names if a.name.startswith(package + ".")}
+        graph[name] = deps - {name}
+    return graph
+
+
+@pytest.mark.parametrize("package", ["moenerf.metrics", "moenerf.data"])
+def test_no_import_circle(package):
+    import importlib
+
+    pkg = importlib.import_module(package)
+    graph = _module_imports(os.path.dirname(pkg.__file__), package)
+    graph.pop(package, None)  # the package's lazy __init__ names everything; nothing imports it back
+    state: dict[str, int] = {}
+
+    def visit(node: str, path: list[str]) -> None:
+        if state.get(node) == 1:
+            raise AssertionError(f"import circle: {' -> '.join(path + [node])}")
+        if state.get(node) == 2 or node not in graph:
+            return
+        state[node] = 1
+        for dep in sorted(graph[node]):
+            visit(dep, path + [node])
+        state[node] = 2
+
+    for node in sorted(graph):
+        visit(node, [])
+    if package == "moenerf.metrics":  # the edge that made the circle is gone (not just hidden in a function)
+        assert "moenerf.metrics.image" not in graph["moenerf.metrics.lpips"]
+        assert graph["moenerf.metrics.coerce"] == set()
