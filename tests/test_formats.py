@@ -261,3 +261,18 @@ def test_cli_simulate_and_fit_take_the_format(tmp_path, capsys):
     (out / "poses_bounds.npy").unlink()
     assert main(["fit", str(out), "--out", str(tmp_path / "run"), "--steps", "1"]) == 2
     assert "not a dataset folder of a known format" in capsys.readouterr().err
+
+
+def test_a_dense_expert_trains_and_renders_in_the_ndc_box(sims):
+    from moenerf.evaluate import EvalConfig, evaluate_field
+    from moenerf.fields import build_field
+    from moenerf.train import TrainConfig, train_field
+
+    scene = load_llff(sims["llff"])
+    field = build_field("dense", aabb=scene.aabb.tolist(), num_voxels=4096, mlp_hidden=16, upsample_steps=[])
+    assert torch.equal(field.aabb, scene.aabb)  # the grid spans the NDC box
+    res = train_field(field, scene, TrainConfig(steps=30, batch_rays=256, progress=False, occupancy_every=0))
+    losses = [h["loss"] for h in res.history if "loss" in h]
+    assert losses and all(np.isfinite(losses))
+    out = evaluate_field(res.field, scene, EvalConfig(write_renders=False), None)
+    assert out["metrics"]["psnr"]["mean"] > 5.0 and out["scene"]["aabb"][0][2] == -1.0
