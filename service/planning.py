@@ -253,7 +253,9 @@ class Planner:
         root = self.settings.datasets_root.resolve()
         out = []
         if root.is_dir():
-            for marker in sorted(root.glob("**/transforms_train.json")):
+            # a marker file of each dataset format (moenerf.data.formats.MARKERS): Blender, NSVF, LLFF
+            markers = [m for name in ("transforms_train.json", "intrinsics.txt", "poses_bounds.npy") for m in root.glob(f"**/{name}")]
+            for marker in sorted(markers):
                 folder = marker.parent
                 if not folder.resolve().is_relative_to(root) or folder == root:
                     continue  # a symlink pointing outside the data root is not offered
