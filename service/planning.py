@@ -254,9 +254,8 @@ class Planner:
         out = []
         if root.is_dir():
             # a marker file of each dataset format (moenerf.data.formats.MARKERS): Blender, NSVF, LLFF
-            markers = [m for name in ("transforms_train.json", "intrinsics.txt", "poses_bounds.npy") for m in root.glob(f"**/{name}")]
-            for marker in sorted(markers):
-                folder = marker.parent
+            folders = {m.parent for name in ("transforms_train.json", "intrinsics.txt", "poses_bounds.npy") for m in root.glob(f"**/{name}")}
+            for folder in sorted(folders):
                 if not folder.resolve().is_relative_to(root) or folder == root:
                     continue  # a symlink pointing outside the data root is not offered
                 out.append({"name": folder.relative_to(root).as_posix()})
