@@ -61,7 +61,7 @@ def test_straight_alpha_composited_on_white_and_black():
     # white - black = 1 - alpha in every channel; the colour kept at alpha 0 does not leak
     diff = white.split("train").images - black.split("train").images
     assert torch.allclose(diff, (1 - white.split("train").alphas)[..., None].expand_as(diff), atol=1e-6)
-    assert torch.equal(white.split("train").alphas, black.split("train").alphas)
+    assert torch.equal(white.split("train").alphas, black.split("train").alphas)  # alpha is read, not composited
     assert 0.4 < float(white.split("train").alphas.unique()[1]) < 0.6  # the half-transparent ring
 
 

@@ -88,7 +88,7 @@ def test_checkpoint_round_trip_is_bit_identical(tmp_path):
     save_checkpoint(tmp_path / "f.pt", f)
     g, _ = load_checkpoint(tmp_path / "f.pt")
     x, d = torch.rand(30, 3) - 0.5, torch.nn.functional.normalize(torch.randn(30, 3), dim=-1)
-    with torch.no_grad():
+    with torch.no_grad():  # bit-exact on purpose: the same computation on the reloaded parameters
         assert all(torch.equal(a, b) for a, b in zip(f(x, d), g(x, d)))
 
 

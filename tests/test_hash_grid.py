@@ -73,8 +73,13 @@ def test_dense_indexing_exactly_when_the_level_fits_the_table():
 def test_encoding_matches_the_paper_definition_with_dense_and_hashed_levels():
     enc = HashEncoding(4, 2, 8, 2, 12, axis_scale=(1.0, 0.5, 1.0)).double()
     assert any(enc.dense_levels) and not all(enc.dense_levels)
+    with torch.no_grad():
+        enc.table.normal_()  # O(1) entries, so an absolute tolerance means the same on every level
     xn = torch.rand(300, 3, dtype=torch.float64) * 2.4 - 1.2  # some outside the box
-    assert torch.equal(enc(xn), reference_encoding(enc, xn))
+    # Two different float64 computations (embedding_bag's weighted sum against a multiply-and-sum
+    # corner by corner) differ in the last bits, by platform (one ulp on aarch64).  A wrong corner,
+    # weight or hash moves an entry by O(1) * a weight far above 1e-10; rounding stays near 1e-15.
+    torch.testing.assert_close(enc(xn), reference_encoding(enc, xn), rtol=1e-10, atol=1e-12)
 
 
 def test_spatial_hash_of_one_vertex_by_hand():
@@ -85,6 +90,8 @@ def test_spatial_hash_of_one_vertex_by_hand():
     # vertex (1, 1, 1) = xn -1 + 2/8; hash = 1 ^ 2654435761 ^ 805459861 mod 16
     h = (1 ^ 2654435761 ^ 805459861) % 16
     xn = torch.full((1, 3), -1 + 2 / 8, dtype=torch.float64)
+    # exact on purpose: xn is a vertex in binary (weights exactly 1 and 0) and the entries are
+    # small integers, so every IEEE machine computes exactly h
     assert enc(xn).item() == h
 
 
@@ -103,18 +110,22 @@ def test_vertices_and_box_corners_read_one_entry_with_weight_one():
     interior = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, -1.0]], dtype=torch.float64)  # vertices of both levels (N = 2, 4)
     xn = torch.cat([corners, interior])
     out = enc(xn)
-    assert torch.equal(out, reference_encoding(enc, xn))
+    # two different computations of the same value: close, not bit-equal (see the test above)
+    torch.testing.assert_close(out, reference_encoding(enc, xn), rtol=1e-10, atol=1e-12)
     for lvl, r in enumerate(enc.level_res):
         v = ((xn + 1) / 2 * torch.tensor(r, dtype=torch.float64)).round().long()
         if enc.dense_levels[lvl]:
             ix = v[:, 0] + v[:, 1] * (r[0] + 1) + v[:, 2] * (r[0] + 1) * (r[1] + 1)
         else:
             ix = (v[:, 0] ^ v[:, 1] * HASH_PRIMES[1] ^ v[:, 2] * HASH_PRIMES[2]) % 64
+        # exact on purpose (the property): at a vertex the weights are exactly 1 and 0, so the
+        # output is the stored entry bit for bit (1 * v and v + 0 * u are exact in IEEE arithmetic)
         assert torch.equal(out[:, 2 * lvl : 2 * lvl + 2], enc.table[enc.level_offsets[lvl] + ix])
 
 
 def test_points_outside_the_box_read_zero_and_have_zero_density():
     enc = HashEncoding(2, 2, 8, 2, 8)
+    # exact zeros on purpose: outside the box every weight is 0, not merely small
     assert torch.equal(enc(torch.tensor([[1.2, 0.0, 0.0], [0.0, 0.0, -3.0]])), torch.zeros(2, 4))
     f = small()
     x = torch.tensor([[1.5, 0.0, 0.0], [0.0, 0.0, 0.6], [-2.0, -2.0, -2.0]])
@@ -134,6 +145,7 @@ def test_hash_collisions_share_an_entry_and_accumulate_gradients():
     with torch.no_grad():
         enc.table.copy_(torch.tensor([[3.0], [5.0], [7.0], [11.0]], dtype=torch.float64))
     out = enc(xn)
+    # exact on purpose: vertices read one integer entry with weight exactly 1 (and sum integer grads)
     assert out[0].item() == out[1].item() == 3.0
     out.sum().backward()
     assert enc.table.grad[0].item() == 2.0 and enc.table.grad[1:].abs().sum() == 0
@@ -150,7 +162,10 @@ def test_chunked_encoding_equals_one_pass():
     x = torch.rand(1000, 3) * 2 - 1
     whole = enc(x)
     enc.max_entries = 8 * 4 * 64  # 64 points per chunk
-    assert torch.equal(enc(x), whole)
+    # Rows are independent, but a vectorised kernel may round a row differently by where it falls
+    # in the batch (SIMD body vs tail); a chunking bug (a shifted or dropped chunk) moves a row by
+    # the size of the features themselves (~1e-4 at this init), far above float32 rounding of them.
+    torch.testing.assert_close(enc(x), whole, rtol=1e-5, atol=1e-9)
 
 
 def test_trunc_exp_is_safe_and_exp_below_the_cap():
@@ -175,7 +190,9 @@ def test_spherical_harmonics_are_orthonormal():
     assert y.shape == (n, 16) == (n, spherical_harmonics_dim(4))
     gram = y.T @ y * (4 * math.pi / n)
     assert torch.allclose(gram, torch.eye(16, dtype=torch.float64), atol=1e-3)
-    assert torch.equal(spherical_harmonics(d[:5], 2), y[:5, :4])
+    # degree 2 is a prefix of degree 4; same formula on a smaller batch, compared at float64
+    # rounding (a wrong basis function would be off by O(1))
+    torch.testing.assert_close(spherical_harmonics(d[:5], 2), y[:5, :4], rtol=1e-12, atol=1e-14)
     with pytest.raises(ValueError, match="degree"):
         spherical_harmonics(d, 5)
 
@@ -232,6 +249,7 @@ def test_checkpoint_round_trip_is_bit_identical(tmp_path):
     assert type(g) is HashGridField and g.resolution() == f.resolution()
     with torch.no_grad():
         a, b = f(x, d), g(x, d)
+    # bit-exact on purpose: the same computation on the same (reloaded) parameters
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
 
 

@@ -235,8 +235,14 @@ def test_float32_and_float64_renders_agree():
         out32 = render_rays(moe32, o, d, settings(moe32.filter_step))
         out64 = render_rays(moe64, o.double(), d.double(), settings(moe64.filter_step))
     assert out64.rgb.dtype == torch.float64
-    assert len(out32.samples) == len(out64.samples)
-    rel = ((out32.rgb.double() - out64.rgb).abs() / out64.rgb.abs().clamp(min=1e-6)).max()
+    # Sample counts come from ceil((t_end - t_start) / step) and the filter/skip thresholds, each
+    # computed in its own dtype: a sample at a boundary may fall either way on one platform and
+    # not another.  Compare the rays that kept the same samples, and require nearly all of them.
+    n32 = torch.bincount(out32.samples.ray_ids, minlength=len(o))
+    n64 = torch.bincount(out64.samples.ray_ids, minlength=len(o))
+    same = n32 == n64
+    assert same.float().mean() >= 0.95
+    rel = ((out32.rgb.double() - out64.rgb).abs() / out64.rgb.abs().clamp(min=1e-6))[same].max()
     assert rel < 1e-5
     assert (out32.opacity > 0.5).any()  # the rays do hit the ball
 
@@ -275,7 +281,7 @@ def test_filter_is_a_copy_that_does_not_drift_with_its_expert():
     before = moe.density_filter.grid.grid.clone()
     with torch.no_grad():
         moe.experts[0].density_grid.grid.add_(5.0)
-    assert torch.equal(moe.density_filter.grid.grid, before)
+    assert torch.equal(moe.density_filter.grid.grid, before)  # a copy left untouched: exact
 
 
 def test_learned_filter_is_distilled_towards_the_mixture():
@@ -325,7 +331,7 @@ def test_checkpoint_round_trip_rebuilds_the_whole_mixture(tmp_path):
     loaded, _ = load_checkpoint(tmp_path / "moe.pt")
     assert isinstance(loaded, MoEField) and loaded.filter_step == 0.0321
     assert loaded.config == moe.config
-    assert torch.equal(loaded.density_filter.grid.grid, moe.density_filter.grid.grid)
+    assert torch.equal(loaded.density_filter.grid.grid, moe.density_filter.grid.grid)  # checkpoint round trip
     assert [e.cost_name for e in loaded.experts] == ["expert0", "expert1", "expert2"]
     x, d = points(100)
     loaded.eval()
@@ -372,7 +378,7 @@ def test_empty_input_and_renormalisation_only_for_k_above_one():
     renorm.load_state_dict(raw.state_dict())
     x, d = points(100)
     with torch.no_grad():
-        assert torch.equal(raw(x, d)[1], renorm(x, d)[1])  # k = 1 keeps the raw probability
+        assert torch.equal(raw(x, d)[1], renorm(x, d)[1])  # k = 1 keeps the raw probability (same code path: exact)
 
 
 @pytest.mark.parametrize("family,grid", [("tensorf", "factorized"), ("hash", "hash")])
@@ -391,4 +397,4 @@ def test_model_agnostic_other_families_with_a_gate_of_their_family(family, grid,
     moe.eval()
     x, dd = points(50)
     with torch.no_grad():
-        assert torch.equal(moe(x, dd)[1], loaded(x, dd)[1])
+        assert torch.equal(moe(x, dd)[1], loaded(x, dd)[1])  # checkpoint round trip: exact

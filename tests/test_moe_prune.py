@@ -33,7 +33,7 @@ def test_marked_vertices_are_all_a_lookup_depends_on():
     reads.mark(xn)
     before = grid(xn)
     reads.prune()
-    assert torch.equal(grid(xn), before)
+    assert torch.equal(grid(xn), before)  # exact: pruning must not change a read (same ops, same read entries)
     assert 0 < int(reads.read.sum()) < reads.read.numel()
 
 
@@ -47,6 +47,7 @@ def test_pruned_mixture_renders_identically_with_fewer_nonzeros():
     report = prune_unread(moe, (o, d), st)
     with torch.no_grad():
         after = render_image(moe, o, d, st)
+    # exact on purpose: pruning must not change a render (same ops on the same read entries)
     assert torch.equal(before["rgb"], after["rgb"]) and torch.equal(before["opacity"], after["opacity"])
     assert report["nonzero_before"] == nonzero
     assert report["nonzero_after"] == count_nonzero(moe)["nonzero"] < nonzero
@@ -66,10 +67,10 @@ def test_pruning_under_an_occupancy_grid_the_evaluator_would_rebuild():
     report = prune_unread(moe, (o, d), st, occupancy_resolution=12)
     rebuilt = OccupancyGrid(moe.aabb, 12)
     rebuilt.update(moe.skip_density, st.step_size, st.skip_threshold)  # V_D untouched: same grid
-    assert torch.equal(rebuilt.occupied, occ.occupied)
+    assert torch.equal(rebuilt.occupied, occ.occupied)  # booleans from the same computation
     with torch.no_grad():
         after = render_image(moe, o, d, st, rebuilt)
-    assert torch.equal(before["rgb"], after["rgb"])
+    assert torch.equal(before["rgb"], after["rgb"])  # exact: pruning must not change a render
     assert report["nonzero_after"] < report["nonzero_before"]
 
 
@@ -120,7 +121,7 @@ def test_factorized_and_hash_experts_prune_exactly(family):
     with torch.no_grad():
         after = render_image(moe, o, d, st)
     assert report["verified"] is True and report["not_pruned"] == {}
-    assert torch.equal(before["rgb"], after["rgb"])
+    assert torch.equal(before["rgb"], after["rgb"])  # exact: pruning must not change a render
     assert report["nonzero_after"] < report["nonzero_before"]
     assert "gate.encoding" in report["grids"]
 
@@ -136,4 +137,4 @@ def test_a_missed_read_is_caught_and_rolled_back(monkeypatch):
     state = {k: v.clone() for k, v in moe.state_dict().items()}
     report = prune_unread(moe, (o, d), st)
     assert report["verified"] is False and report["nonzero_after"] == report["nonzero_before"]
-    assert all(torch.equal(v, state[k]) for k, v in moe.state_dict().items())
+    assert all(torch.equal(v, state[k]) for k, v in moe.state_dict().items())  # a rollback restores the copy

@@ -52,7 +52,7 @@ def test_pictures_for_three_experts():
     assert set(pics) == {"gate_expert0", "gate_expert1", "gate_expert2", "gate_assignment", "expert0", "expert1", "expert2"}
     for img in pics.values():
         assert img.shape == (H, W, 3) and img.min() >= 0 and img.max() <= 1
-    assert torch.equal(pics["gate_expert1"][..., 0], pics["gate_assignment"][..., 1])
+    assert torch.equal(pics["gate_expert1"][..., 0], pics["gate_assignment"][..., 1])  # slices of one tensor
 
 
 def test_pictures_for_four_experts_use_a_colour_coded_argmax():

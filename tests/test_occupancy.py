@@ -28,7 +28,7 @@ def test_points_outside_the_box_are_empty_and_state_round_trips():
     grid.update(ball, step=0.05)
     again = OccupancyGrid.from_state_dict(grid.state_dict())
     pts = torch.rand(500, 3) * 2 - 1
-    assert torch.equal(grid.query(pts), again.query(pts))
+    assert torch.equal(grid.query(pts), again.query(pts))  # booleans from a state round trip: exact
 
 
 def test_carving_empties_what_any_view_sees_as_background():

@@ -66,7 +66,7 @@ def test_packed_rays_are_independent():
     assert T[0] == 1 and T[2] == 1
     assert torch.isclose(T[1], torch.tensor(math.exp(-0.5)))
     out = composite(rgb, sigma, s, (1.0, 1.0, 1.0))
-    assert out.opacity[1] == 0 and torch.equal(out.rgb[1], torch.ones(3))  # empty ray: background
+    assert out.opacity[1] == 0 and torch.equal(out.rgb[1], torch.ones(3))  # empty ray: background, exactly
 
 
 def test_weights_sum_to_opacity_and_background_fills_the_rest():
@@ -113,7 +113,7 @@ def test_no_samples_at_all():
     rgb, sigma, s = packed(torch.zeros(0), torch.zeros(0), torch.zeros(0), 4)
     sigma.requires_grad_(True)
     out = composite(rgb, sigma, s, (1.0, 1.0, 1.0))
-    assert torch.equal(out.rgb, torch.ones(4, 3)) and torch.equal(out.opacity, torch.zeros(4))
+    assert torch.equal(out.rgb, torch.ones(4, 3)) and torch.equal(out.opacity, torch.zeros(4))  # no samples: exact
     out.rgb.sum().backward()  # no error on an empty graph
 
 

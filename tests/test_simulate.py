@@ -111,7 +111,7 @@ def test_camera_rigs_are_deterministic_distinct_and_look_at_the_target():
     rig = load_spec("diffuse").cameras
     train, test = split_poses(rig, "train"), split_poses(rig, "test")
     assert train.shape == (100, 4, 4) and test.shape == (50, 4, 4)
-    assert np.array_equal(train, split_poses(rig, "train"))
+    assert np.array_equal(train, split_poses(rig, "train"))  # determinism: the same computation twice
     gaps = np.linalg.norm(test[:, None, :3, 3] - train[None, :, :3, 3], axis=-1).min(axis=1)
     assert gaps.min() > 1e-3  # no test camera sits on a training camera
     for poses in (train, test):

@@ -81,12 +81,16 @@ def test_vertices_box_corners_and_cell_boundaries_read_stored_values_exactly():
     planes, lines = enc.plane_views(), enc.line_views()
     for i, ((a, b), v) in enumerate(zip(PLANE_AXES, LINE_AXES)):
         expect = planes[i][:, ii[:, b], ii[:, a]].T * lines[i][:, ii[:, v]].T
-        assert torch.equal(out[:, i], expect)
+        # i / (n - 1) * 2 - 1 and back to cell units need not land exactly on the integer i, so
+        # the weights may be 1 - ulp and ulp rather than 1 and 0: close at float64 rounding.  A
+        # wrong vertex, axis pairing or weight reads another stored value, off by O(init_scale = 0.1).
+        torch.testing.assert_close(out[:, i], expect, rtol=1e-10, atol=1e-12)
 
 
 def test_points_outside_the_box_read_zero_and_have_zero_density():
     enc = VMEncoding([4, 4, 4], 2)
     outside = torch.tensor([[1.5, 0.0, 0.0], [0.0, -1.01, 0.0], [0.2, 0.3, 3.0]])
+    # exact zeros on purpose: outside the box the weights are 0, not merely small
     assert torch.equal(enc(outside), torch.zeros(3, 6))
     f = small()
     lo, hi = torch.tensor(AABB)
@@ -155,6 +159,7 @@ def test_checkpoint_round_trip_is_bit_identical(tmp_path):
     assert type(g) is TensoRFField and g.resolution() == f.resolution()
     with torch.no_grad():
         a, b = f(x, d), g(x, d)
+    # bit-exact on purpose: the same computation on the same (reloaded) parameters
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
 
 
