@@ -286,11 +286,23 @@ def test_filter_is_a_copy_that_does_not_drift_with_its_expert():
 
 def test_learned_filter_is_distilled_towards_the_mixture():
     moe = make_moe(filter={"learned": True}).train()
-    moe(*points(300))
-    losses, _ = moe.collect_reports()
-    assert "filter" in losses and torch.isfinite(losses["filter"])
-    losses["filter"].backward()
-    assert moe.density_filter.grid.grid.grad.abs().sum() > 0
+    with torch.no_grad():
+        moe.density_filter.grid.grid.add_(1.0)  # pull V_D away from the experts: a gap to close
+    x, _ = points(300)
+    opt = torch.optim.Adam([moe.density_filter.grid.grid], lr=0.2)
+    history = []
+    for _ in range(50):
+        opt.zero_grad()
+        moe.density(x)  # density-only passes report the same distillation loss, at less cost
+        losses, _ = moe.collect_reports()
+        assert "filter" in losses and torch.isfinite(losses["filter"])
+        losses["filter"].backward()
+        if not history:  # distillation moves V_D only: the mixture's sigma is its fixed target
+            assert moe.density_filter.grid.grid.grad.abs().sum() > 0
+            assert all(p.grad is None or not p.grad.any() for p in moe.experts.parameters())
+        history.append(float(losses["filter"].detach()))
+        opt.step()
+    assert history[-1] < 0.5 * history[0]  # V_D's alpha approaches the mixture's on the kept points
 
 
 def test_authors_options_run():

@@ -96,4 +96,7 @@ def test_alpha_combine_mixes_alpha_over_one_step():
 def test_alpha_combine_of_an_opaque_point_stays_finite():
     comb = Combiner(1, "alpha", 0.1, torch.float32, "cpu")
     comb.add(torch.tensor([0]), torch.tensor([1.0]), torch.tensor([1e30]))
-    assert torch.isfinite(comb.sigma()).all()
+    sigma = comb.sigma()
+    assert torch.isfinite(sigma).all()
+    # and still opaque: alpha over the step within float32 rounding of 1 (sigma = 0 would fail)
+    assert float(-torch.expm1(-sigma * 0.1)) >= 1 - 1e-6
