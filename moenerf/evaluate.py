@@ -160,7 +160,7 @@ def evaluate_field(
         "per_image": per_image,
         "cost": {"flops_by_component_per_image": {k: v["flops"] / max(n_views, 1) for k, v in flops["by_component"].items()},
                  "points_by_component_per_image": {k: v["points"] / max(n_views, 1) for k, v in flops["by_component"].items()},
-                 "parameters_by_tensor": nonzero.get("by_tensor", {})},
+                 "parameters_by_tensor": nonzero["tensors"]},
         "timings": {"render_seconds": render_seconds, "render_seconds_per_image": render_seconds / max(n_views, 1)},
         "protocol": {
             "image_metrics": IMAGE_METRIC_PROTOCOL,

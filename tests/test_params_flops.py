@@ -59,6 +59,23 @@ def test_the_field_decides_which_tensors_count():
     assert out["total"] == 54 + 27 and out["nonzero"] == 54 + 27
 
 
+def test_results_json_records_the_count_of_every_tensor(tmp_path):
+    from moenerf.evaluate import EvalConfig, evaluate_field
+    from moenerf.fields import build_field
+    from scenes import make_scene
+
+    field = build_field("dense", aabb=[[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], num_voxels=6**3)
+    with torch.no_grad():
+        field.density_grid.grid[..., 0].zero_()  # some zeros, so "nonzero" differs from "total"
+    cfg = EvalConfig(max_images=1, write_renders=False, occupancy_resolution=0)
+    evaluate_field(field, make_scene(n_train=1, n_test=1, size=4), cfg, out_dir=tmp_path)
+    results = json.loads((tmp_path / "results.json").read_text())
+    by_tensor = results["cost"]["parameters_by_tensor"]
+    assert by_tensor and by_tensor == count_nonzero(field)["tensors"]
+    assert sum(v["nonzero"] for v in by_tensor.values()) == results["metrics"]["nonzero_parameters"]
+    assert by_tensor["density_grid.grid"]["nonzero"] < by_tensor["density_grid.grid"]["total"]
+
+
 def test_count_nonzero_rejects_what_is_not_a_field():
     with pytest.raises(TypeError, match="needs a field"):
         count_nonzero([torch.ones(3)])
