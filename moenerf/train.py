@@ -9,7 +9,6 @@ field's schedule changes its parameters, and refreshes an occupancy grid from
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass, field as dc_field
 from pathlib import Path
@@ -22,6 +21,8 @@ from moenerf.cameras import ray_aabb_intersect
 from moenerf.data.scene import Scene
 from moenerf.fields.base import Field
 from moenerf.fields.checkpoint import field_from_record, field_record
+from moenerf.losses import photometric_loss
+from moenerf.metrics.image import psnr_from_mse
 from moenerf.occupancy import OccupancyGrid
 from moenerf.render import RenderSettings, render_rays, step_from_voxels
 
@@ -181,7 +182,7 @@ def train_field(
             idx = torch.randint(0, origins.shape[0], (cfg.batch_rays,), generator=generator).to(device)
             jitter = torch.rand(cfg.batch_rays, generator=generator).to(device) if cfg.jitter else None
             out = render_rays(field, origins[idx], dirs[idx], settings, occupancy, jitter)
-            mse = torch.mean((out.rgb - target[idx]) ** 2)
+            mse = photometric_loss(out.rgb, target[idx])
             losses, stats = field.collect_reports()
             losses.update(field.regularization())
             if cfg.opacity_entropy_weight > 0:
@@ -198,7 +199,7 @@ def train_field(
 
             if step % cfg.log_every == 0 or step == cfg.steps:
                 now = time.perf_counter()
-                psnr = -10.0 * math.log10(max(float(mse.detach()), 1e-10))
+                psnr = psnr_from_mse(float(mse.detach()))
                 record = {
                     "step": step,
                     "loss": float(loss.detach()),

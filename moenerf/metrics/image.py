@@ -84,11 +84,15 @@ def _pair(pred: Any, gt: Any) -> tuple[np.ndarray, np.ndarray]:
     return np.clip(p, 0.0, 1.0), np.clip(g, 0.0, 1.0)
 
 
+def psnr_from_mse(mse: float) -> float:
+    """PSNR in dB of colours in [0, 1] with mean squared error ``mse``: -10 log10(max(mse, 1e-10))."""
+    return -10.0 * math.log10(max(float(mse), MSE_FLOOR))
+
+
 def psnr(pred: Any, gt: Any) -> float:
     """PSNR in dB of one image: ``-10 log10(max(MSE, 1e-10))``; pred, gt: [H, W, 3] in [0, 1]."""
     p, g = _pair(pred, gt)
-    mse = float(np.mean((p - g) ** 2))
-    return -10.0 * math.log10(max(mse, MSE_FLOOR))
+    return psnr_from_mse(float(np.mean((p - g) ** 2)))
 
 
 def ssim(pred: Any, gt: Any) -> float:
