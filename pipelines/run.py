@@ -258,21 +258,5 @@ class SweepCallback(Callback):
             self._ended = True
 
 
-def sweep_report_from_dir(sweep_dir: str | Path) -> dict[str, Path]:
-    """Rebuild a sweep's report from its jobs' summaries (e.g. after a partial failure)."""
-    from pipelines.report import write_sweep_report
-
-    sweep_dir = Path(sweep_dir)
-    jobs = [json.loads(p.read_text()) for p in sorted(sweep_dir.glob(f"*/{SUMMARY_NAME}"))]
-    return write_sweep_report(jobs, sweep_dir)
-
-
-def plan_for(overrides: list[str]) -> Plan:
-    """The plan a list of overrides describes (what the service shows before queueing)."""
-    from pipelines.config import compose_config
-
-    return build_plan(compose_config(overrides))
-
-
 if __name__ == "__main__":
     _hydra_main()()

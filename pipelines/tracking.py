@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from moenerf.text import exception_line
+
 PARENT_TAG = "mlflow.parentRunId"
 RUN_NAME_TAG = "mlflow.runName"
 FAILURE_TAG = "failure_reason"
@@ -53,11 +55,6 @@ def _sanitize_key(key: str) -> str:
 def _param_value(v: Any) -> str:
     s = v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=str)
     return s if len(s) <= MAX_PARAM_LEN else s[: MAX_PARAM_LEN - 3] + "..."
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0] if text else ''}"[:1000]
 
 
 class Tracker:
@@ -101,7 +98,7 @@ class Tracker:
 
     def end_run(self, run_id: str, status: str = "FINISHED", reason: str | BaseException | None = None) -> None:
         if reason is not None:
-            text = _one_line(reason) if isinstance(reason, BaseException) else str(reason)
+            text = exception_line(reason) if isinstance(reason, BaseException) else str(reason)
             self.set_tags(run_id, {FAILURE_TAG: text})
         self._retry(self.client.set_terminated, run_id, status)
 

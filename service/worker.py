@@ -34,6 +34,8 @@ from celery import Celery, signals
 from celery.exceptions import Ignore
 from kombu import Queue
 
+from moenerf.text import exception_line
+
 from service.jobs import JobStore, StartDecision
 from service.orchestrate import BARRIER, FINALIZE, ON_ERROR, RUN_STAGE
 from service.settings import CONTROL_QUEUE, STAGE_QUEUE, Settings, load_settings
@@ -263,11 +265,6 @@ def _interruptible():
         signal.signal(signal.SIGINT, previous)
 
 
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0] if text else ''}"[:1000]
-
-
 def _json_safe(value: Any) -> Any:
     return json.loads(json.dumps(value, default=str))
 
@@ -334,7 +331,7 @@ def execute_stage(job_id: str, name: str, round_: int, owner: str) -> dict[str, 
                     tracking = tracking_for(job_id)
                     outputs = get_stage_runner()(decision.spec, decision.inputs, str(settings.work_root), tracking)
                 except Exception as exc:
-                    reason = _one_line(exc)
+                    reason = exception_line(exc)
                     log.error("stage %s failed: %s", name, reason)
                     js.fail_stage(job_id, name, reason)
                     raise StageFailed(f"stage {name} failed: {reason}") from None
@@ -405,7 +402,7 @@ def on_job_error(request: Any, exc: Any, traceback: Any, job_id: str | None = No
     if job_id is None:
         return
     js = store()
-    reason = exc if isinstance(exc, str) else _one_line(exc) if isinstance(exc, BaseException) else str(exc)
+    reason = exc if isinstance(exc, str) else exception_line(exc) if isinstance(exc, BaseException) else str(exc)
     if js.fail_job(job_id, reason):
         log.warning("job %s failed: %s", job_id, reason)
     _end_parent_quietly(js, js.get_job(job_id))

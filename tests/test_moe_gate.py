@@ -111,14 +111,12 @@ def test_default_resolutions_per_grid_kind():
 
 
 def test_factorized_gate_when_tensorf_exists():
-    pytest.importorskip("moenerf.fields.tensorf")
     gate = build_gate({"grid": "factorized", "resolution": 8}, 3)
     p = gate(*_xn())
     assert torch.allclose(p.sum(-1), torch.ones(32))
 
 
 def test_hash_gate_when_hash_grid_exists():
-    pytest.importorskip("moenerf.fields.hash_grid")
     gate = build_gate({"grid": "hash", "hash_log2_size": 12, "hash_max_resolution": 32}, 3)
     p = gate(*_xn())
     assert torch.allclose(p.sum(-1), torch.ones(32))

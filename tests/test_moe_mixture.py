@@ -395,7 +395,6 @@ def test_empty_input_and_renormalisation_only_for_k_above_one():
 
 @pytest.mark.parametrize("family,grid", [("tensorf", "factorized"), ("hash", "hash")])
 def test_model_agnostic_other_families_with_a_gate_of_their_family(family, grid, tmp_path):
-    pytest.importorskip(f"moenerf.fields.{'tensorf' if family == 'tensorf' else 'hash_grid'}")
     moe = build_moe(family_experts(family), MoEConfig(top_k=2, gate={"grid": grid, "channels": 4, "hash_log2_size": 8}))
     moe.train()
     o, d = rays(32)

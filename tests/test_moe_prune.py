@@ -109,7 +109,6 @@ def test_bad_rays_are_named():
 
 @pytest.mark.parametrize("family", ["tensorf", "hash"])
 def test_factorized_and_hash_experts_prune_exactly(family):
-    pytest.importorskip(f"moenerf.fields.{'tensorf' if family == 'tensorf' else 'hash_grid'}")
     grid = "factorized" if family == "tensorf" else "hash"
     gate = {"grid": grid, "resolution": 6, "channels": 4, "hash_log2_size": 8}
     moe = build_moe(family_experts(family), MoEConfig(top_k=1, gate=gate, filter={"init": "highest"})).eval()
@@ -127,7 +126,6 @@ def test_factorized_and_hash_experts_prune_exactly(family):
 
 
 def test_a_missed_read_is_caught_and_rolled_back(monkeypatch):
-    pytest.importorskip("moenerf.fields.tensorf")
     from moenerf.moe import prune as prune_module
 
     monkeypatch.setattr(prune_module, "FAMILY_SHARED_STENCILS", {})  # forget that app_vm reads via density_vm

@@ -37,6 +37,7 @@ import torch
 
 from moenerf.data.images import ImageReadError, read_image, write_image
 from moenerf.data.scene import Scene, Split
+from moenerf.text import one_line
 
 DEFAULT_NEAR, DEFAULT_FAR = 2.0, 6.0
 REQUIRED_SPLITS = ("train", "test")
@@ -49,12 +50,8 @@ class DatasetError(ValueError):
     """Bad data in a dataset folder.  The message is one line naming the file (and frame)."""
 
 
-def _one_line(message: str) -> str:
-    return " ".join(str(message).split())
-
-
 def _fail(message: str) -> DatasetError:
-    return DatasetError(_one_line(message))
+    return DatasetError(one_line(message))
 
 
 # ----------------------------------------------------------------------------- poses
@@ -131,8 +128,10 @@ def _to_rgba(pixels: np.ndarray) -> np.ndarray:
     return pixels[..., :4]
 
 
-def composite(rgba: np.ndarray, background, downscale: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Straight-alpha RGBA [H, W, 4] -> (rgb on background [H/k, W/k, 3], alpha [H/k, W/k]).
+def composite_rgba(rgba: np.ndarray, background, downscale: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Alpha "over" (not volume compositing: that is :func:`moenerf.render.composite`).
+
+    Straight-alpha RGBA [H, W, 4] -> (rgb on background [H/k, W/k, 3], alpha [H/k, W/k]).
 
     Downscaling averages premultiplied colour and alpha over k x k blocks (area
     filter), so the result equals compositing first and averaging after.
@@ -220,7 +219,7 @@ def _load_split(root: Path, split: str, json_path: Path, downscale: int, backgro
                 f"{where}: image size {pixels.shape[1]}x{pixels.shape[0]} differs from the split's "
                 f"{size[1]}x{size[0]} (frame 0)"
             )
-        rgb, alpha = composite(_to_rgba(pixels), background, downscale)
+        rgb, alpha = composite_rgba(_to_rgba(pixels), background, downscale)
         images.append(rgb)
         alphas.append(alpha)
         poses.append(pose)

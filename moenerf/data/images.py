@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
+from moenerf.text import one_line
+
 _UNASSOCIATED = "oiio:UnassociatedAlpha"
 _PNG_DEPTHS = {8: ("uint8", np.uint8, 255.0), 16: ("uint16", np.uint16, 65535.0)}
 _EXR_FORMATS = {16: "half", 32: "float"}
@@ -29,10 +31,6 @@ class ImageReadError(ValueError):
 
 class ImageWriteError(ValueError):
     """An image could not be written; the message names the file."""
-
-
-def _one_line(message: str) -> str:
-    return " ".join(str(message).split())
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -47,11 +45,11 @@ def read_image(path: str | Path) -> np.ndarray:
     config.attribute(_UNASSOCIATED, 1)
     inp = oiio.ImageInput.open(str(path), config)
     if inp is None:
-        raise ImageReadError(f"{path}: cannot open image: {_one_line(oiio.geterror())}")
+        raise ImageReadError(f"{path}: cannot open image: {one_line(oiio.geterror())}")
     try:
         pixels = inp.read_image("float")
         if pixels is None:
-            raise ImageReadError(f"{path}: cannot read image: {_one_line(inp.geterror() or oiio.geterror())}")
+            raise ImageReadError(f"{path}: cannot read image: {one_line(inp.geterror() or oiio.geterror())}")
     finally:
         inp.close()
     pixels = np.asarray(pixels, dtype=np.float32)
@@ -96,11 +94,11 @@ def write_image(path: str | Path, array: np.ndarray, *, bits: int | None = None)
     path.parent.mkdir(parents=True, exist_ok=True)
     out = oiio.ImageOutput.create(str(path))
     if out is None:
-        raise ImageWriteError(f"{path}: cannot create image writer: {_one_line(oiio.geterror())}")
+        raise ImageWriteError(f"{path}: cannot create image writer: {one_line(oiio.geterror())}")
     try:
         if not out.open(str(path), spec):
-            raise ImageWriteError(f"{path}: cannot open for writing: {_one_line(out.geterror())}")
+            raise ImageWriteError(f"{path}: cannot open for writing: {one_line(out.geterror())}")
         if not out.write_image(np.ascontiguousarray(data)):
-            raise ImageWriteError(f"{path}: write failed: {_one_line(out.geterror())}")
+            raise ImageWriteError(f"{path}: write failed: {one_line(out.geterror())}")
     finally:
         out.close()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import torch
 from torch import Tensor
 
 from moenerf.cameras import rays_from_poses
@@ -65,7 +64,3 @@ class Scene:
         if name not in self.splits:
             raise KeyError(f"scene {self.name!r} has no split {name!r} (has: {sorted(self.splits)})")
         return self.splits[name]
-
-    @property
-    def background_tensor(self) -> Tensor:
-        return torch.tensor(self.background, dtype=torch.float32)

@@ -265,17 +265,13 @@ def _build_grid_encoding(spec: dict[str, Any]) -> tuple[nn.Module, int, float]:
     if kind == "dense":
         return DenseTable(channels, res, init_std=float(spec["init_std"])), channels, float(cost.trilinear_flops(channels))
     if kind == "factorized":
-        try:
-            from moenerf.fields.tensorf import VMEncoding
-        except ImportError as exc:  # the TensoRF family is written separately
-            raise ValueError(f"gate grid 'factorized' needs moenerf.fields.tensorf.VMEncoding: {exc}") from exc
+        from moenerf.fields.tensorf import VMEncoding
+
         enc = VMEncoding(res, channels)
         _small_random_(enc, float(spec["init_std"]))
         return enc, _out_dim(enc, channels), _encoding_flops(enc, channels)
-    try:
-        from moenerf.fields.hash_grid import HashEncoding
-    except ImportError as exc:
-        raise ValueError(f"gate grid 'hash' needs moenerf.fields.hash_grid.HashEncoding: {exc}") from exc
+    from moenerf.fields.hash_grid import HashEncoding
+
     finest = spec["hash_max_resolution"] or max(spec["resolution"])
     enc = HashEncoding(
         levels=int(spec["hash_levels"]),

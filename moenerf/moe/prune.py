@@ -153,23 +153,12 @@ class HashReads(_RowReads):
 
 
 def _trackers() -> dict[type, Callable[[nn.Module], Any]]:
-    """Encoding type -> read tracker (the factorized and hash families register when present)."""
+    """Encoding type -> read tracker."""
+    from moenerf.fields.hash_grid import HashEncoding
+    from moenerf.fields.tensorf import VMEncoding
     from moenerf.moe.gate import DenseTable
 
-    out: dict[type, Callable[[nn.Module], Any]] = {DenseGrid: DenseGridReads, DenseTable: DenseTableReads}
-    try:
-        from moenerf.fields.tensorf import VMEncoding
-
-        out[VMEncoding] = VMReads
-    except ImportError:  # pragma: no cover - family not installed
-        pass
-    try:
-        from moenerf.fields.hash_grid import HashEncoding
-
-        out[HashEncoding] = HashReads
-    except ImportError:  # pragma: no cover
-        pass
-    return out
+    return {DenseGrid: DenseGridReads, DenseTable: DenseTableReads, VMEncoding: VMReads, HashEncoding: HashReads}
 
 
 # Family -> (reader, source): the reader's tables are indexed by the source's stencils, so it
