@@ -202,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simulate", help="write a simulated scene as a Blender-format dataset")
-    s.add_argument("scene", help="a built-in scene name (conf/scene/NAME.yaml) or a scene YAML path")
+    s.add_argument("scene", help="a built-in scene name (diffuse, glossy, translucent) or a scene YAML path")
     s.add_argument("--out", required=True)
     s.add_argument("--num-train", type=int)
     s.add_argument("--num-val", type=int)

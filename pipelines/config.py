@@ -185,10 +185,15 @@ DATASET_SCENE_OPTION = "folder"
 
 
 def register_configs() -> None:
-    """Register the schema (the primary config's first default) and the ``scene=folder``
-    option.  Idempotent."""
+    """Register the schema (the primary config's first default), the ``scene=folder``
+    option and the ``${moenerf_scene:NAME}`` resolver through which ``conf/scene/NAME.yaml``
+    selects the spec the core ships (:mod:`moenerf.registry`).  Idempotent."""
     from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
 
+    from moenerf.registry import builtin_scene_simulator
+
+    OmegaConf.register_new_resolver("moenerf_scene", builtin_scene_simulator, replace=True)
     cs = ConfigStore.instance()
     cs.store(name=SCHEMA_NAME, node=PipelineConf)
     cs.store(group="scene", name=DATASET_SCENE_OPTION,

@@ -2,9 +2,9 @@
 
 ``simulate("diffuse", out_dir)`` renders a built-in scene; a path to a YAML
 file of the same schema (see ``spec``) or a mapping works too.  Built-in
-scenes are ``conf/scene/<name>.yaml`` in the repository (the parent folder of
-the ``moenerf`` package), plus any folder named by the environment variable
-``MOENERF_SCENE_DIR`` (searched first).  Output is written through
+scenes are package data, ``moenerf/data/simulate/scenes/<name>.yaml`` (found
+through :mod:`moenerf.registry`, so an installed package has them), plus any
+folder named by the environment variable ``MOENERF_SCENE_DIR`` (searched first).  Output is written through
 ``moenerf.data.blender.write_blender`` with ``aabb``, ``near`` and ``far``
 metadata, so loading it exercises the same loader as a real dataset.
 """
@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from moenerf import registry
 from moenerf.data.blender import write_blender
 from moenerf.data.simulate.cameras import focal_length, split_poses
 from moenerf.data.simulate.render import compile_scene, near_far, render_view
@@ -32,11 +33,12 @@ SCENE_DIR_ENV = "MOENERF_SCENE_DIR"
 
 
 def scene_dirs() -> list[Path]:
-    """Folders searched for scene YAML files, in order."""
+    """Folders searched for scene YAML files, in order: ``MOENERF_SCENE_DIR``, then the package's."""
     dirs = []
     if os.environ.get(SCENE_DIR_ENV):
         dirs.append(Path(os.environ[SCENE_DIR_ENV]))
-    dirs.append(Path(__file__).resolve().parents[3] / "conf" / "scene")
+    # an installed package is a folder on disk (wheels are unpacked), so the Traversable is a path
+    dirs.append(Path(str(registry.scenes_dir())))
     return dirs
 
 
