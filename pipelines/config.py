@@ -38,7 +38,6 @@ from omegaconf import MISSING
 # that installs the package elsewhere points MOENERF_CONF_DIR at its copy.
 CONF_DIR = Path(os.environ.get("MOENERF_CONF_DIR", Path(__file__).resolve().parents[1] / "conf"))
 PRIMARY_CONFIG = "config"
-FAMILIES_DIR = Path(__file__).resolve().parents[1] / "moenerf" / "fields"
 
 
 class ConfigValidationError(ValueError):
@@ -476,18 +475,11 @@ def list_builtin_scenes(config_dir: str | Path | None = None) -> list[dict[str, 
     return out
 
 
-_REGISTER = re.compile(r"""@register\(\s*["']([^"']+)["']\s*\)""")
-
-
 def known_families() -> list[str]:
-    """Expert families declared in ``moenerf/fields/*.py`` (read from the source, not imported:
-    importing would pull torch into the API process).  Empty if the sources are not found."""
-    if not FAMILIES_DIR.is_dir():
-        return []
-    names = set()
-    for path in FAMILIES_DIR.glob("*.py"):
-        names.update(_REGISTER.findall(path.read_text(errors="replace")))
-    return sorted(names)
+    """The expert families the core ships (:mod:`moenerf.registry`, torch-free)."""
+    from moenerf.registry import family_names
+
+    return family_names()
 
 
 def flatten(d: dict, prefix: str = "") -> dict[str, Any]:

@@ -18,25 +18,22 @@ cache serves one for the other.  The pretrain config holds only that expert's ow
 (family, kwargs, its capacity factor, training) -- never M or lambda -- so a lambda sweep
 pretrains each expert once and M=3 reuses the first three experts of M=5.
 
-**Code version** (:func:`code_version`): ``moenerf.__version__`` plus a hash of the source
-files that decide what a stage computes (``moenerf/**/*.py`` and ``pipelines/stages.py``).
-Reports and tracking code are not part of it, so editing them does not retrain anything.
-``MOENERF_CODE_VERSION`` overrides it (e.g. a deployment that pins one image tag).
+**Code version** (:func:`pipelines.code_version.code_version`): ``moenerf.__version__`` plus a
+hash of the source of every module the stage runner imports (found by reading the sources, not a
+list to remember).  Reports and tracking code are not part of it, so editing them does not
+retrain anything.  ``MOENERF_CODE_VERSION`` overrides it (e.g. a deployment that pins one image tag).
 """
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
-import os
-import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-KEY_SOURCES = ("moenerf/**/*.py", "pipelines/stages.py")
+from pipelines.code_version import code_version, report_code_version
+
 SCENE, REPORT = "scene", "report"
 BASELINE = "baseline/extended"
 
@@ -106,39 +103,6 @@ class Plan:
 # ---- keys -------------------------------------------------------------------------------------------
 def _sha(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()).hexdigest()
-
-
-@functools.lru_cache(maxsize=None)
-def _source_hash(root: str, patterns: tuple[str, ...] = KEY_SOURCES) -> str:
-    h = hashlib.sha256()
-    base = Path(root)
-    files = sorted({p for pattern in patterns for p in base.glob(pattern) if p.is_file()})
-    for p in files:
-        h.update(p.relative_to(base).as_posix().encode())
-        h.update(b"\0")
-        h.update(p.read_bytes())
-    return h.hexdigest()[:16]
-
-
-def _package_version() -> str:
-    text = (ROOT / "moenerf" / "__init__.py").read_text(errors="replace") if (ROOT / "moenerf" / "__init__.py").is_file() else ""
-    m = re.search(r"""__version__\s*=\s*["']([^"']+)["']""", text)
-    return m.group(1) if m else "0"
-
-
-def code_version() -> str:
-    """``<moenerf version>+<hash of the stage-relevant sources>`` (see the module docstring)."""
-    pinned = os.environ.get("MOENERF_CODE_VERSION")
-    if pinned:
-        return pinned
-    return f"{_package_version()}+{_source_hash(str(ROOT))}"
-
-
-def report_code_version() -> str:
-    """A hash of ``pipelines/report.py``: part of the report stage's config, so a changed report
-    is rewritten on the next run while every training and evaluation stage stays cached (the
-    report module is not in :func:`code_version`, which keys every stage)."""
-    return _source_hash(str(ROOT), ("pipelines/report.py",))
 
 
 # training settings that change how a stage reports, not what it computes: a stage run with

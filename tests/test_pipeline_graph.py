@@ -130,13 +130,7 @@ def test_the_report_stage_is_keyed_by_the_report_code(tiny, monkeypatch, tmp_pat
 
     plan = build_plan(tiny)
     assert plan.stage("report").config["report_code"] == graph.report_code_version()
-    # the hash follows the report module's contents
-    (tmp_path / "pipelines").mkdir()
-    hashes = []
-    for text in ("A = 1\n", "A = 2\n"):
-        (tmp_path / "pipelines" / "report.py").write_text(text)
-        hashes.append(graph._source_hash.__wrapped__(str(tmp_path), ("pipelines/report.py",)))
-    assert hashes[0] != hashes[1]
+    # the hash follows the report module's contents (tests/test_code_version.py edits it)
     # another report module rewrites the report only: training and evaluation stay cached
     monkeypatch.setattr(graph, "report_code_version", lambda: "another-report")
     a, b = _keys(plan), _keys(build_plan(tiny))

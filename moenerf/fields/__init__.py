@@ -1,21 +1,27 @@
 """Field families.  Each family is one module in this package that defines a
-:class:`~moenerf.fields.base.Field` subclass decorated with :func:`register`;
-modules are discovered automatically, so a new family touches nothing else."""
+:class:`~moenerf.fields.base.Field` subclass decorated with :func:`register`, and one line
+in :data:`moenerf.registry.FAMILIES` (module and class by name, readable without torch by
+the layers above); :func:`register` refuses a family the registry does not list there."""
 
 from __future__ import annotations
 
 import importlib
-import pkgutil
 from typing import Any
 
+from moenerf import registry
 from moenerf.fields.base import Field
 
 _REGISTRY: dict[str, type[Field]] = {}
-_NOT_FAMILIES = {"base", "encoding", "checkpoint"}
 
 
 def register(name: str):
     def deco(cls: type[Field]) -> type[Field]:
+        module, qualname = registry.family_target(name)  # ValueError for a family not listed
+        if (cls.__module__, cls.__qualname__) != (module, qualname):
+            raise ValueError(
+                f"family {name!r} is {module}:{qualname} in moenerf.registry.FAMILIES, "
+                f"not {cls.__module__}:{cls.__qualname__}"
+            )
         cls.family = name
         _REGISTRY[name] = cls
         return cls
@@ -24,9 +30,9 @@ def register(name: str):
 
 
 def _discover() -> None:
-    for info in pkgutil.iter_modules(__path__):
-        if info.name not in _NOT_FAMILIES and not info.name.startswith("_"):
-            importlib.import_module(f"{__name__}.{info.name}")
+    for name in registry.family_names():
+        if name not in _REGISTRY:
+            importlib.import_module(registry.family_target(name)[0])
 
 
 def families() -> dict[str, type[Field]]:
