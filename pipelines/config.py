@@ -38,7 +38,6 @@ from omegaconf import MISSING
 # that installs the package elsewhere points MOENERF_CONF_DIR at its copy.
 CONF_DIR = Path(os.environ.get("MOENERF_CONF_DIR", Path(__file__).resolve().parents[1] / "conf"))
 PRIMARY_CONFIG = "config"
-FAMILIES_DIR = Path(__file__).resolve().parents[1] / "moenerf" / "fields"
 
 
 class ConfigValidationError(ValueError):
@@ -185,10 +184,15 @@ DATASET_SCENE_OPTION = "folder"
 
 
 def register_configs() -> None:
-    """Register the schema (the primary config's first default) and the ``scene=folder``
-    option.  Idempotent."""
+    """Register the schema (the primary config's first default), the ``scene=folder``
+    option and the ``${moenerf_scene:NAME}`` resolver through which ``conf/scene/NAME.yaml``
+    selects the spec the core ships (:mod:`moenerf.registry`).  Idempotent."""
     from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
 
+    from moenerf.registry import builtin_scene_simulator
+
+    OmegaConf.register_new_resolver("moenerf_scene", builtin_scene_simulator, replace=True)
     cs = ConfigStore.instance()
     cs.store(name=SCHEMA_NAME, node=PipelineConf)
     cs.store(group="scene", name=DATASET_SCENE_OPTION,
@@ -475,18 +479,11 @@ def list_builtin_scenes(config_dir: str | Path | None = None) -> list[dict[str, 
     return out
 
 
-_REGISTER = re.compile(r"""@register\(\s*["']([^"']+)["']\s*\)""")
-
-
 def known_families() -> list[str]:
-    """Expert families declared in ``moenerf/fields/*.py`` (read from the source, not imported:
-    importing would pull torch into the API process).  Empty if the sources are not found."""
-    if not FAMILIES_DIR.is_dir():
-        return []
-    names = set()
-    for path in FAMILIES_DIR.glob("*.py"):
-        names.update(_REGISTER.findall(path.read_text(errors="replace")))
-    return sorted(names)
+    """The expert families the core ships (:mod:`moenerf.registry`, torch-free)."""
+    from moenerf.registry import family_names
+
+    return family_names()
 
 
 def flatten(d: dict, prefix: str = "") -> dict[str, Any]:

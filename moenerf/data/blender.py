@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from moenerf.data.blender_writer import write_blender  # noqa: F401  (the format's other half, re-exported)
-from moenerf.data.compositing import BACKGROUNDS, check_background, check_downscale, composite
+from moenerf.data.compositing import BACKGROUNDS, check_background, check_downscale, composite_rgba
 from moenerf.data.compositing import to_rgba as _to_rgba
 from moenerf.data.errors import DatasetError  # noqa: F401  (re-exported: callers catch it from here)
 from moenerf.data.errors import fail as _fail
@@ -121,7 +121,7 @@ def _load_split(root: Path, split: str, json_path: Path, downscale: int, backgro
                 f"{where}: image size {pixels.shape[1]}x{pixels.shape[0]} differs from the split's "
                 f"{size[1]}x{size[0]} (frame 0)"
             )
-        rgb, alpha = composite(_to_rgba(pixels), background, downscale)
+        rgb, alpha = composite_rgba(_to_rgba(pixels), background, downscale)
         images.append(rgb)
         alphas.append(alpha)
         poses.append(pose)

@@ -24,8 +24,10 @@ def to_rgba(pixels: np.ndarray) -> np.ndarray:
     return pixels[..., :4]
 
 
-def composite(rgba: np.ndarray, background, downscale: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Straight-alpha RGBA [H, W, 4] -> (rgb on background [H/k, W/k, 3], alpha [H/k, W/k]).
+def composite_rgba(rgba: np.ndarray, background, downscale: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Alpha "over" (not volume compositing: that is :func:`moenerf.render.composite`).
+
+    Straight-alpha RGBA [H, W, 4] -> (rgb on background [H/k, W/k, 3], alpha [H/k, W/k]).
 
     Downscaling averages premultiplied colour and alpha over k x k blocks (area
     filter), so the result equals compositing first and averaging after.

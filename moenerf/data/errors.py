@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
+from moenerf.text import one_line
+
 
 class DatasetError(ValueError):
     """Bad data in a dataset folder.  The message is one line naming the file (and frame)."""
-
-
-def one_line(message: str) -> str:
-    return " ".join(str(message).split())
 
 
 def fail(message: str) -> DatasetError:

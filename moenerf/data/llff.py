@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from moenerf.cameras import ndc_rays, rays_from_poses
-from moenerf.data.compositing import check_background, check_downscale, composite, to_rgba
+from moenerf.data.compositing import check_background, check_downscale, composite_rgba, to_rgba
 from moenerf.data.errors import fail
 from moenerf.data.images import ImageReadError, read_image
 from moenerf.data.poses import check_pose, llff_to_opengl
@@ -115,7 +115,7 @@ def _read_images(root: Path, count: int, downscale: int, background) -> tuple[li
                 raise fail(f"{path}: image size {size[1]}x{size[0]} is not divisible by downscale {k}")
         elif pixels.shape[:2] != size:
             raise fail(f"{path}: image size {pixels.shape[1]}x{pixels.shape[0]} differs from {size[1]}x{size[0]}")
-        images.append(composite(to_rgba(pixels), background, k)[0])
+        images.append(composite_rgba(to_rgba(pixels), background, k)[0])
     return images, [f"{folder.name}/{p.stem}" for p in files], folder.name
 
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from moenerf.data.compositing import check_background, check_downscale, composite, to_rgba
+from moenerf.data.compositing import check_background, check_downscale, composite_rgba, to_rgba
 from moenerf.data.errors import fail
 from moenerf.data.images import ImageReadError, read_image
 from moenerf.data.poses import aabb_from_cameras, bounds_around_box, check_pose, opencv_to_opengl, parse_aabb
@@ -157,7 +157,7 @@ def load_nsvf(
                     raise fail(f"{images[stem]}: image size {size[1]}x{size[0]} is not divisible by downscale {downscale}")
             elif pixels.shape[:2] != size:
                 raise fail(f"{images[stem]}: image size {pixels.shape[1]}x{pixels.shape[0]} differs from {size[1]}x{size[0]}")
-            rgb, alpha = composite(to_rgba(pixels), bg, downscale)
+            rgb, alpha = composite_rgba(to_rgba(pixels), bg, downscale)
             rgbs.append(rgb)
             alphas.append(alpha)
             c2ws.append(c2w)

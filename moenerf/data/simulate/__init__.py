@@ -2,14 +2,15 @@
 
 ``simulate("diffuse", out_dir)`` renders a built-in scene; a path to a YAML
 file of the same schema (see ``spec``) or a mapping works too.  Built-in
-scenes are ``conf/scene/<name>.yaml`` in the repository (the parent folder of
-the ``moenerf`` package), plus any folder named by the environment variable
-``MOENERF_SCENE_DIR`` (searched first).  Output is written through the
-format's writer -- Blender (``write_blender``, with ``aabb``, ``near`` and ``far``
-metadata), NSVF (``write_nsvf``: the same cameras, OpenCV poses, ``bbox.txt``) or LLFF
-(``write_llff``: a forward-facing rig, images composited on white, per-view depth bounds
-of the scene box) -- so loading it exercises the same loader as a real dataset.  NSVF and
-LLFF folders also get ``simulator.json`` (the spec and the settings used).
+scenes are package data, ``moenerf/data/simulate/scenes/<name>.yaml`` (found
+through :mod:`moenerf.registry`, so an installed package has them), plus any
+folder named by the environment variable ``MOENERF_SCENE_DIR`` (searched first).
+Output is written through the format's writer -- Blender (``write_blender``, with
+``aabb``, ``near`` and ``far`` metadata), NSVF (``write_nsvf``: the same cameras, OpenCV
+poses, ``bbox.txt``) or LLFF (``write_llff``: a forward-facing rig, images composited on
+white, per-view depth bounds of the scene box) -- so loading it exercises the same loader
+as a real dataset.  NSVF and LLFF folders also get ``simulator.json`` (the spec and the
+settings used).
 """
 
 from __future__ import annotations
@@ -24,8 +25,9 @@ import json
 import numpy as np
 import yaml
 
+from moenerf import registry
 from moenerf.data.blender_writer import write_blender
-from moenerf.data.compositing import BACKGROUNDS, composite
+from moenerf.data.compositing import BACKGROUNDS, composite_rgba
 from moenerf.data.llff_writer import write_llff
 from moenerf.data.nsvf_writer import write_nsvf
 from moenerf.data.simulate.cameras import focal_length, forward_facing_poses, split_poses, view_depth_bounds
@@ -42,11 +44,12 @@ SCENE_DIR_ENV = "MOENERF_SCENE_DIR"
 
 
 def scene_dirs() -> list[Path]:
-    """Folders searched for scene YAML files, in order."""
+    """Folders searched for scene YAML files, in order: ``MOENERF_SCENE_DIR``, then the package's."""
     dirs = []
     if os.environ.get(SCENE_DIR_ENV):
         dirs.append(Path(os.environ[SCENE_DIR_ENV]))
-    dirs.append(Path(__file__).resolve().parents[3] / "conf" / "scene")
+    # an installed package is a folder on disk (wheels are unpacked), so the Traversable is a path
+    dirs.append(Path(str(registry.scenes_dir())))
     return dirs
 
 
@@ -166,7 +169,7 @@ def simulate(
         out = write_nsvf(out_dir, splits, focal, rig.width, rig.height, aabb=scene.aabb)
     else:
         views_rgba = splits["views"]
-        rgb = np.stack([composite(v, BACKGROUNDS["white"])[0] for v in views_rgba["images_rgba"]])
+        rgb = np.stack([composite_rgba(v, BACKGROUNDS["white"])[0] for v in views_rgba["images_rgba"]])
         bounds = view_depth_bounds(views_rgba["c2w"], scene.aabb)
         out = write_llff(out_dir, rgb, views_rgba["c2w"], focal, bounds)
     (Path(out) / "simulator.json").write_text(json.dumps(meta, indent=2) + "\n")
