@@ -5,7 +5,8 @@
 #   python -m pipelines.run scene=glossy moe.num_experts=4 moe.top_k=2 moe.lambda_aux=1e-3
 #   python -m pipelines.run scene=folder scene.path=DIR       (a Blender-format dataset folder)
 #   python -m pipelines.run -m moe.lambda_aux=1e-4,1e-3,1e-2 moe.num_experts=3,4,5 [hydra/launcher=joblib]
-# The schema (types, known keys) is pipelines/config.py; see pipelines/README.md.
+# The schema (types, known keys) is pipelines/config/schema.py, derived from moenerf/config.py;
+# see pipelines/README.md.
 defaults:
   - pipeline_schema
   - scene: diffuse

@@ -14,7 +14,7 @@ import json
 import platform
 import statistics
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 import moenerf
+from moenerf.config import EvalConfig  # noqa: F401  (defined in the torch-free moenerf.config; importable from here)
 from moenerf.cost import FLOPS_CONVENTION, FlopMeter
 from moenerf.data.images import write_image
 from moenerf.data.scene import Scene
@@ -34,25 +35,6 @@ from moenerf.train import render_settings_for
 RESULTS_NAME = "results.json"
 SSIM_MIN_SIZE = 11  # the gaussian window
 LPIPS_MIN_SIZE = 31  # AlexNet's second pooling
-
-
-@dataclass
-class EvalConfig:
-    """split: which split to evaluate; max_images: evaluate only the first N views (0: all);
-    chunk: rays per render call; write_renders: save PNGs; step_ratio / skip_threshold: as in
-    training (the same values give the same sampling); occupancy_resolution: the empty-space grid
-    rebuilt from the field before rendering (0: none); lpips_weights: path of the torchvision
-    AlexNet checkpoint (None: the MOENERF_ALEXNET_WEIGHTS variable or the torch hub cache)."""
-
-    split: str = "test"
-    max_images: int = 0
-    chunk: int = 8192
-    write_renders: bool = True
-    step_ratio: float = 0.5
-    skip_threshold: float = 1e-4
-    occupancy_resolution: int = 64
-    lpips_weights: str | None = None
-    extra_images_views: int = 1
 
 
 def _sha256(array: np.ndarray) -> str:

@@ -19,6 +19,7 @@ import torch
 from tqdm.auto import tqdm
 
 from moenerf.cameras import ray_aabb_intersect
+from moenerf.config import TrainConfig  # noqa: F401  (defined in the torch-free moenerf.config; importable from here)
 from moenerf.data.scene import Scene
 from moenerf.fields.base import Field
 from moenerf.fields.checkpoint import field_from_record, field_record
@@ -26,36 +27,6 @@ from moenerf.occupancy import OccupancyGrid
 from moenerf.render import RenderSettings, render_rays, step_from_voxels
 
 CHECKPOINT_NAME = "checkpoint.pt"
-
-
-@dataclass
-class TrainConfig:
-    """steps: optimisation steps; batch_rays: rays per step; lr_decay: the factor every group's
-    learning rate is multiplied by over the whole run (exponential); step_ratio: sample step in
-    voxels of the field's finest grid; skip_threshold: see RenderSettings; occupancy_every /
-    occupancy_start: refresh period / first refresh of the empty-space grid (0 disables);
-    checkpoint_every: period of resumable checkpoints (0: only at the end); max_seconds: stop
-    early after this much training time (0: no limit); opacity_entropy_weight: weight of the
-    binary entropy of each ray's opacity (DVGO's ``weight_entropy_last``), which drives the
-    density of empty space towards zero so the occupancy grid can skip it."""
-
-    steps: int = 2000
-    batch_rays: int = 1024
-    lr_decay: float = 0.1
-    step_ratio: float = 0.5
-    skip_threshold: float = 1e-4
-    occupancy_resolution: int = 64
-    occupancy_every: int = 200
-    occupancy_start: int = 200
-    jitter: bool = True
-    carve: bool = True
-    carve_threshold: float = 0.02
-    opacity_entropy_weight: float = 1e-3
-    checkpoint_every: int = 1000
-    log_every: int = 50
-    seed: int = 0
-    progress: bool = True
-    max_seconds: float = 0.0
 
 
 @dataclass

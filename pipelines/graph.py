@@ -182,7 +182,7 @@ def model_label_for_k(k: int) -> str:
 def build_plan(cfg: dict[str, Any]) -> Plan:
     """The stages a composed config (``pipelines.config.compose_config``) asks for.  The config
     is validated and normalised first (idempotent), so a JSON request's dict works too."""
-    from pipelines.config import validate
+    from pipelines.config import moe_stage_options, validate
 
     cfg = validate(cfg)
     version = code_version()
@@ -218,7 +218,8 @@ def build_plan(cfg: dict[str, Any]) -> Plan:
                     "train": pre_train, "load": load}, [SCENE])
         experts.append(spec.name)
 
-    moe_common = _no_none({k: moe.get(k) for k in ("weights", "normalizer", "combine", "renormalize")})
+    # every other MoEConfig option that is set (None: the core's default, out of the key)
+    moe_common = moe_stage_options(moe, ensemble=False)
     trained: list[tuple[str, str, dict[str, Any]]] = []  # (label, training stage, budget)
     pre_steps = int(pre_train["steps"])
     ft_steps = int(ft_train["steps"])
@@ -235,7 +236,7 @@ def build_plan(cfg: dict[str, Any]) -> Plan:
         # the ensemble has no gate: lambda, the gate and the aux-loss options do not apply, so they
         # stay out of its config (and key) -- a lambda sweep finetunes one ensemble
         mcfg = {"top_k": M, "ensemble": True, "lambda_aux": 0.0,
-                **_no_none({"combine": moe.get("combine")}), "filter": moe.get("filter") or {}}
+                **moe_stage_options(moe, ensemble=True), "filter": moe.get("filter") or {}}
         spec = add("finetune/ensemble", "finetune", {"moe": mcfg, "num_experts": M, "train": ft_train, "load": load},
                    [SCENE, *experts])
         trained.append(("ensemble", spec.name, moe_budget))

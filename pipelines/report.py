@@ -19,48 +19,12 @@ import math
 from pathlib import Path
 from typing import Any
 
+from pipelines.results import collect_models, expert_shares, model_record  # noqa: F401  (re-exported for callers)
+
 ROLE_ORDER = {"baseline": 0, "moe": 1, "ensemble": 2, "expert": 3}
 
 
 # ---- collecting ---------------------------------------------------------------------------------------
-def collect_models(models_cfg: list[dict[str, Any]], inputs: dict[str, dict[str, Any]], workdir: str | Path) -> list[dict[str, Any]]:
-    """One record per evaluated model from the report stage's inputs (results.json + training)."""
-    workdir = Path(workdir)
-    out = []
-    for m in models_cfg:
-        ev = inputs[m["evaluate"]]
-        path = Path(ev["files"]["results"])
-        results = json.loads((path if path.is_absolute() else workdir / path).read_text())
-        own = inputs[m["train"][-1]].get("training") or {}
-        total = sum(float((inputs[t].get("training") or {}).get("train_seconds") or 0.0) for t in m["train"])
-        rec = model_record(m["label"], m["role"], results, own.get("train_seconds"), total, ev.get("run_id"))
-        cpu = [inputs[t].get("cpu_seconds") for t in m["train"]]
-        rec["total_cpu_seconds"] = sum(cpu) if all(c is not None for c in cpu) else None
-        rec["key"] = ev.get("key")  # the evaluation's stage key: one model shared by several jobs of a sweep
-        out.append(rec)
-    return out
-
-
-def model_record(label: str, role: str, results: dict[str, Any], train_seconds: float | None, total_train_seconds: float | None,
-                 run_id: str | None = None) -> dict[str, Any]:
-    from pipelines.stages import expert_shares
-
-    m = results["metrics"]
-    return {
-        "label": label, "role": role,
-        "psnr": m["psnr"]["mean"], "ssim": m["ssim"]["mean"], "lpips": m["lpips"]["mean"],
-        "nonzero_parameters": m["nonzero_parameters"], "total_parameters": m.get("total_parameters"),
-        # a mixture's ||w||_0 after pruning the grid entries no routed test point reads (issue 4);
-        # single experts are not pruned, so this row is n/a for them
-        "nonzero_reachable": m.get("nonzero_parameters_reachable"),
-        "gflops_per_image": m["gflops_per_image"],
-        "train_seconds": train_seconds, "total_train_seconds": total_train_seconds,
-        "render_seconds_per_image": (results.get("timings") or {}).get("render_seconds_per_image"),
-        "expert_share": expert_shares(results),
-        "budget": results.get("budget"), "run_id": run_id,
-    }
-
-
 def ordered(models: list[dict[str, Any]]) -> list[dict[str, Any]]:
     def key(m):
         label = m["label"]

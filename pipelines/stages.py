@@ -20,9 +20,6 @@ import functools
 import json
 import random
 import shutil
-import signal
-import sys
-import threading
 import time
 import uuid
 from dataclasses import dataclass
@@ -32,6 +29,8 @@ from typing import Any, Callable, Iterator
 from pipelines.cache import StageCache
 from pipelines.config import flatten
 from pipelines.graph import StageSpec, code_version
+from pipelines.results import expert_shares, summarize_results  # noqa: F401  (re-exported: callers import them from here)
+from pipelines.runtime import _restore_torch_threads, _sigterm_as_exit, seed_everything  # noqa: F401  (seed_everything re-exported)
 from pipelines.tracking import STAGE_KEY_TAG, MetricBuffer, Tracker
 
 OUTPUTS_NAME = "outputs.json"
@@ -193,39 +192,6 @@ def _execute(spec: StageSpec, inputs: dict[str, dict[str, Any]], store: StageCac
     if record:
         store.put(spec.key, spec.name, spec.kind, outputs, seconds)
     return {**outputs, "cached": False}
-
-
-@contextlib.contextmanager
-def _sigterm_as_exit() -> Iterator[None]:
-    """SIGTERM (``kill``, a cancelled Celery task, a SLURM time-out) becomes ``SystemExit`` while a
-    stage runs, so its MLflow run ends KILLED with the reason instead of staying RUNNING.  Only
-    where nobody else handles the signal, and only from the main thread (a Python rule)."""
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
-        yield
-        return
-
-    def handler(signum, frame):
-        raise SystemExit(f"terminated by signal {signum}")
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-@contextlib.contextmanager
-def _restore_torch_threads() -> Iterator[None]:
-    """A stage may set torch's thread count (``runtime.threads``); the next job in the same
-    process must not inherit it."""
-    torch = sys.modules.get("torch")
-    before = torch.get_num_threads() if torch is not None else None
-    try:
-        yield
-    finally:
-        torch = sys.modules.get("torch")
-        if torch is not None and before is not None and torch.get_num_threads() != before:
-            torch.set_num_threads(before)
 
 
 def _finish_outputs(spec: StageSpec, result: dict[str, Any], store: StageCache, seconds: float, run_id: str | None) -> dict[str, Any]:
@@ -419,35 +385,6 @@ def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
             "model": cfg["model"], "metrics": summary}
 
 
-def summarize_results(results: dict[str, Any]) -> dict[str, Any]:
-    m = results["metrics"]
-    out = {"psnr": m["psnr"]["mean"], "ssim": m["ssim"]["mean"], "lpips": m["lpips"]["mean"],
-           "gflops_per_image": m["gflops_per_image"], "nonzero_parameters": m["nonzero_parameters"],
-           "render_seconds_per_image": results["timings"]["render_seconds_per_image"]}
-    for name, share in expert_shares(results).items():
-        out[f"share_{name}"] = share
-    return out
-
-
-def expert_shares(results: dict[str, Any]) -> dict[str, float]:
-    """Share of the points each expert evaluated on the test views, from the FLOP meter's point
-    counts (the mixture names its experts' cost components ``expert{i}``)."""
-    points = (results.get("cost") or {}).get("points_by_component_per_image") or {}
-    per_expert: dict[str, float] = {}
-    for comp, n in points.items():
-        head, _, tail = comp.partition(".")
-        if head.startswith("expert") and head[6:].isdigit() and tail in ("forward", ""):
-            per_expert[head] = per_expert.get(head, 0.0) + float(n)
-    total = sum(per_expert.values())
-    if not total:
-        return {}
-    # an expert that was never routed a point records nothing: it still has a share (zero)
-    count = int((results.get("budget") or {}).get("num_experts") or 0)
-    for i in range(count):
-        per_expert.setdefault(f"expert{i}", 0.0)
-    return {k: per_expert[k] / total for k in sorted(per_expert, key=lambda s: int(s[6:]))}
-
-
 @register_stage("report")
 def report_stage(ctx: StageContext) -> dict[str, Any]:
     from pipelines.report import collect_models, write_report
@@ -457,14 +394,3 @@ def report_stage(ctx: StageContext) -> dict[str, Any]:
     for path in files.values():
         ctx.log_artifact(path, "report")
     return {"files": files, "models": models}
-
-
-def seed_everything(seed: int) -> None:
-    """Python, numpy and torch generators (what a job resets before it starts)."""
-    random.seed(seed)
-    with contextlib.suppress(ImportError):
-        import numpy as np
-
-        np.random.seed(seed % 2**32)
-    if "torch" in sys.modules:  # only if loaded: a torch-free caller stays torch-free
-        sys.modules["torch"].manual_seed(seed)

@@ -1,4 +1,4 @@
-# moenerf.evaluate.EvalConfig fields (null: the core's default), and whether each
+# moenerf.config.EvalConfig fields (null: the core's default), and whether each
 # pretrained expert is also evaluated on its own.
 experts: true
 split: test

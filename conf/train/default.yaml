@@ -1,4 +1,5 @@
-# moenerf.train.TrainConfig fields for each training stage; null keeps the core's default.
+# moenerf.config.TrainConfig fields for each training stage (every field of it is a key here,
+# derived by pipelines/config/schema.py); null keeps the core's default.
 # The extended baseline trains the highest expert for finetune.steps more steps.
 pretrain:
   steps: 2000

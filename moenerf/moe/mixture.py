@@ -24,97 +24,22 @@ The mixture wraps the expert objects it is given (no copy): finetuning changes t
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field as dc_field, fields
+from dataclasses import asdict
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from moenerf import cost
+from moenerf.config import MoEConfig  # noqa: F401  (defined in the torch-free moenerf.config; importable from here)
 from moenerf.fields.base import Field
 from moenerf.fields.encoding import DenseGrid
-from moenerf.moe.density_filter import DensityFilter, filter_spec
-from moenerf.moe.gate import auto_gate_resolution, build_gate, gate_spec
-from moenerf.moe.losses import NORMALIZERS, WEIGHT_SCHEMES, load_balance_loss, resolution_weights
-from moenerf.moe.router import COMBINE_MODES, Combiner, dispatch, top_k
+from moenerf.moe.density_filter import DensityFilter
+from moenerf.moe.gate import auto_gate_resolution, build_gate
+from moenerf.moe.losses import load_balance_loss, resolution_weights
+from moenerf.moe.router import Combiner, dispatch, top_k
 from moenerf.occupancy import OccupancyGrid
 from moenerf.render import alpha_from_density, step_from_voxels
-
-
-@dataclass
-class MoEConfig:
-    """How the mixture routes, mixes and is regularised (paper defaults; authors' choices as options).
-
-    top_k:        experts per point, 1..M (ignored by the ensemble, which uses all M)
-    ensemble:     the paper's "Ens": k = M, G_i = 1/M, no gate, no aux loss
-    lambda_aux:   lambda of Eq. 13
-    weights:      "paper" (Eq. 12, M^(i/(M-1))), "authors" ([1, 1.5, 2.23, 3, 35][:M]), "uniform" (Eq. 10)
-    normalizer:   "batch" (M/|B|^2, paper) | "k_batch" (M/(k|B|)^2, authors)
-    combine:      "density" (Eq. 9 on activated density and colour, paper) | "alpha" (authors)
-    renormalize:  divide the top-k probabilities by their sum (authors; applied for k > 1 only)
-    gate:         see :mod:`moenerf.moe.gate` (kind, grid, resolution, channels, hidden, layers, use_dirs, ...)
-    filter:       see :mod:`moenerf.moe.density_filter` (init, threshold, learned, resolution, ...)
-    expert_regularization: pass the experts' own regularisers (TV, L1) on to the trainer
-    """
-
-    top_k: int = 2
-    ensemble: bool = False
-    lambda_aux: float = 1e-3
-    weights: str = "paper"
-    normalizer: str = "batch"
-    combine: str = "density"
-    renormalize: bool = False
-    gate: dict = dc_field(default_factory=dict)
-    filter: dict = dc_field(default_factory=dict)
-    expert_regularization: bool = True
-
-    @classmethod
-    def from_any(cls, cfg: "MoEConfig | dict | None") -> "MoEConfig":
-        if cfg is None:
-            return cls()
-        if isinstance(cfg, cls):
-            return cls(**asdict(cfg))
-        if not isinstance(cfg, Mapping):
-            raise TypeError(f"MoE config must be a MoEConfig or a mapping, got {type(cfg).__name__}")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(cfg) - known)
-        if unknown:
-            raise ValueError(f"unknown MoE option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        # None keeps the default (a config file's null); mappings become plain dicts (checkpoints)
-        return cls(**{k: (_plain(v) if isinstance(v, Mapping) else v) for k, v in cfg.items() if v is not None})
-
-    def validated(self, num_experts: int) -> "MoEConfig":
-        """A copy with the gate and filter specs completed; raises on any bad value."""
-        m = int(num_experts)
-        if m < 1:
-            raise ValueError("a mixture needs at least one expert")
-        if not self.ensemble and not 1 <= int(self.top_k) <= m:
-            raise ValueError(f"top_k must be between 1 and the number of experts ({m}), got {self.top_k}")
-        if self.weights not in WEIGHT_SCHEMES:
-            raise ValueError(f"unknown aux-loss weights {self.weights!r}; expected one of {', '.join(WEIGHT_SCHEMES)}")
-        if self.normalizer not in NORMALIZERS:
-            raise ValueError(f"unknown aux-loss normalizer {self.normalizer!r}; expected one of {', '.join(NORMALIZERS)}")
-        if self.combine not in COMBINE_MODES:
-            raise ValueError(f"unknown combine mode {self.combine!r}; expected one of {', '.join(COMBINE_MODES)}")
-        if not float(self.lambda_aux) >= 0:
-            raise ValueError(f"lambda_aux must be >= 0, got {self.lambda_aux}")
-        resolution_weights(m, self.weights)  # raises for the authors' list beyond 5 experts
-        out = MoEConfig.from_any(self)
-        out.top_k = m if self.ensemble else int(self.top_k)
-        out.lambda_aux = float(self.lambda_aux)
-        out.gate = gate_spec(self.gate)
-        out.filter = filter_spec(self.filter)
-        return out
-
-
-def _plain(value: Any) -> Any:
-    """Nested mappings / sequences (e.g. OmegaConf's) as plain dicts and lists."""
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, Sequence) and not isinstance(value, (str, bytes)):
-        return [_plain(v) for v in value]
-    return value
 
 
 def _class_path(obj: Any) -> str:

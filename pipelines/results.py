@@ -1,0 +1,85 @@
+"""Pure readers of ``results.json`` (what ``moenerf.evaluate`` writes): the summary a stage
+logs, each expert's share of the points, the records the report is built from.  Used by
+the stages, the report and the command line; imports nothing of either (no import circle)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+
+def load_results(path: str | Path) -> dict[str, Any]:
+    """A ``results.json`` as a dict; a missing or unreadable file names itself."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such results file") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: unreadable results file ({exc})") from None
+
+
+def summarize_results(results: dict[str, Any]) -> dict[str, Any]:
+    m = results["metrics"]
+    out = {"psnr": m["psnr"]["mean"], "ssim": m["ssim"]["mean"], "lpips": m["lpips"]["mean"],
+           "gflops_per_image": m["gflops_per_image"], "nonzero_parameters": m["nonzero_parameters"],
+           "render_seconds_per_image": results["timings"]["render_seconds_per_image"]}
+    for name, share in expert_shares(results).items():
+        out[f"share_{name}"] = share
+    return out
+
+
+def expert_shares(results: dict[str, Any]) -> dict[str, float]:
+    """Share of the points each expert evaluated on the test views, from the FLOP meter's point
+    counts (the mixture names its experts' cost components ``expert{i}``)."""
+    points = (results.get("cost") or {}).get("points_by_component_per_image") or {}
+    per_expert: dict[str, float] = {}
+    for comp, n in points.items():
+        head, _, tail = comp.partition(".")
+        if head.startswith("expert") and head[6:].isdigit() and tail in ("forward", ""):
+            per_expert[head] = per_expert.get(head, 0.0) + float(n)
+    total = sum(per_expert.values())
+    if not total:
+        return {}
+    # an expert that was never routed a point records nothing: it still has a share (zero)
+    count = int((results.get("budget") or {}).get("num_experts") or 0)
+    for i in range(count):
+        per_expert.setdefault(f"expert{i}", 0.0)
+    return {k: per_expert[k] / total for k in sorted(per_expert, key=lambda s: int(s[6:]))}
+
+
+def collect_models(models_cfg: list[dict[str, Any]], inputs: dict[str, dict[str, Any]], workdir: str | Path) -> list[dict[str, Any]]:
+    """One record per evaluated model from the report stage's inputs (results.json + training)."""
+    workdir = Path(workdir)
+    out = []
+    for m in models_cfg:
+        ev = inputs[m["evaluate"]]
+        path = Path(ev["files"]["results"])
+        results = load_results(path if path.is_absolute() else workdir / path)
+        own = inputs[m["train"][-1]].get("training") or {}
+        total = sum(float((inputs[t].get("training") or {}).get("train_seconds") or 0.0) for t in m["train"])
+        rec = model_record(m["label"], m["role"], results, own.get("train_seconds"), total, ev.get("run_id"))
+        cpu = [inputs[t].get("cpu_seconds") for t in m["train"]]
+        rec["total_cpu_seconds"] = sum(cpu) if all(c is not None for c in cpu) else None
+        rec["key"] = ev.get("key")  # the evaluation's stage key: one model shared by several jobs of a sweep
+        out.append(rec)
+    return out
+
+
+def model_record(label: str, role: str, results: dict[str, Any], train_seconds: float | None, total_train_seconds: float | None,
+                 run_id: str | None = None) -> dict[str, Any]:
+    m = results["metrics"]
+    return {
+        "label": label, "role": role,
+        "psnr": m["psnr"]["mean"], "ssim": m["ssim"]["mean"], "lpips": m["lpips"]["mean"],
+        "nonzero_parameters": m["nonzero_parameters"], "total_parameters": m.get("total_parameters"),
+        # a mixture's ||w||_0 after pruning the grid entries no routed test point reads (issue 4);
+        # single experts are not pruned, so this row is n/a for them
+        "nonzero_reachable": m.get("nonzero_parameters_reachable"),
+        "gflops_per_image": m["gflops_per_image"],
+        "train_seconds": train_seconds, "total_train_seconds": total_train_seconds,
+        "render_seconds_per_image": (results.get("timings") or {}).get("render_seconds_per_image"),
+        "expert_share": expert_shares(results),
+        "budget": results.get("budget"), "run_id": run_id,
+    }
