@@ -199,3 +199,104 @@ def test_every_eval_field_is_a_hydra_override_that_reaches_the_evaluator(monkeyp
         evaluate_stage(_context(spec, inputs, tmp_path))
     received = got.value.objects["eval"]
     assert isinstance(received, EvalConfig) and arrived(received, values) == values
+
+
+# ---- the package CLI (--train-set / --eval-set / --moe-set, and the dedicated options) -------------
+def _cli_value(v: Any) -> str:
+    import json
+
+    return json.dumps(v)
+
+
+def test_every_train_and_eval_field_is_a_cli_key_that_reaches_the_trainer_and_evaluator(monkeypatch, tmp_path):
+    import moenerf.evaluate
+    import moenerf.train
+    from moenerf.cli import main
+    from moenerf.train import TrainResult
+
+    train, evaluate = values_for(TrainConfig), values_for(EvalConfig)
+    seen: dict[str, Any] = {}
+
+    def fake_train_field(field, scene, cfg, out_dir=None, on_log=None):
+        seen["train"], seen["field"] = cfg, field
+        return TrainResult(field, 0, 0, 0, 0.0, 0.0, [], None)
+
+    def fake_evaluate(field, scene, cfg=None, out_dir=None, extra=None, occupancy=None):
+        raise Captured(eval=cfg)
+
+    monkeypatch.setattr(moenerf.train, "train_field", fake_train_field)
+    monkeypatch.setattr(moenerf.evaluate, "evaluate_field", fake_evaluate)
+    argv = ["fit", str(FIXTURE), "--out", str(tmp_path / "run"), "--no-progress", "--set", "num_voxels=512", "--set", "mlp_hidden=8"]
+    argv += [a for k, v in train.items() for a in ("--train-set", f"{k}={_cli_value(v)}")]
+    argv += [a for k, v in evaluate.items() for a in ("--eval-set", f"{k}={_cli_value(v)}")]
+    with pytest.raises(Captured) as got:
+        main(argv)
+    assert isinstance(seen["train"], TrainConfig) and arrived(seen["train"], train) == train
+    assert seen["train"].progress is False  # --no-progress: the CLI's own spelling of the runtime field
+    assert seen["field"].init_kwargs()["mlp_hidden"] == 8
+    received = got.value.objects["eval"]
+    assert isinstance(received, EvalConfig) and arrived(received, evaluate) == evaluate
+
+
+def _expert_runs(tmp_path) -> list[Path]:
+    from moenerf.fields import build_field
+    from moenerf.fields.checkpoint import save_checkpoint
+
+    runs = []
+    for i, voxels in enumerate((512, 1000)):
+        run = tmp_path / f"expert{i}"
+        run.mkdir()
+        save_checkpoint(run / "field.pt", build_field("dense", aabb=[[-1, -1, -1], [1, 1, 1]], num_voxels=voxels,
+                                                      mlp_hidden=8, upsample_steps=[]))
+        runs.append(run)
+    return runs
+
+
+def test_every_moe_field_is_a_cli_key_that_reaches_the_mixture(monkeypatch, tmp_path):
+    import moenerf.moe
+    from moenerf.cli import main
+
+    def fake_build_moe(experts, cfg, **kwargs):
+        raise Captured(moe=cfg, experts=experts)
+
+    monkeypatch.setattr(moenerf.moe, "build_moe", fake_build_moe)
+    runs = ",".join(str(r) for r in _expert_runs(tmp_path))
+    base = ["fit", str(FIXTURE), "--out", str(tmp_path / "moe"), "--no-progress", "--moe", runs]
+
+    values = values_for(MoEConfig)
+    with pytest.raises(Captured) as got:
+        main(base + [a for k, v in values.items() for a in ("--moe-set", f"{k}={_cli_value(v)}")])
+    received = got.value.objects["moe"]
+    assert isinstance(received, MoEConfig) and arrived(received, values) == values
+    assert len(got.value.objects["experts"]) == 2
+
+    # the dedicated options are the same fields, and win over --moe-set
+    with pytest.raises(Captured) as got:
+        main(base + ["--moe-set", "top_k=2", "--top-k", "1", "--lambda-aux", "0.5", "--ensemble"])
+    received = got.value.objects["moe"]
+    assert (received.top_k, received.lambda_aux, received.ensemble) == (1, 0.5, True)
+
+
+def test_the_core_choices_are_the_implementations_choices():
+    from moenerf.config import MOE_COMBINE_MODES, MOE_NORMALIZERS, MOE_WEIGHT_SCHEMES
+    from moenerf.moe.losses import NORMALIZERS, WEIGHT_SCHEMES
+    from moenerf.moe.router import COMBINE_MODES
+
+    assert (MOE_WEIGHT_SCHEMES, MOE_NORMALIZERS, MOE_COMBINE_MODES) == (WEIGHT_SCHEMES, NORMALIZERS, COMBINE_MODES)
+
+
+@pytest.mark.parametrize("cls, values, field, words", [
+    (TrainConfig, {"steps": 0}, "steps", "integer >= 1"),
+    (TrainConfig, {"lr_decay": float("nan")}, "lr_decay", "> 0"),
+    (TrainConfig, {"jitter": 1}, "jitter", "true or false"),
+    (TrainConfig, {"batch_rays": 2.5}, "batch_rays", "integer"),
+    (EvalConfig, {"split": "dev"}, "split", "train, val, test"),
+    (MoEConfig, {"combine": "sum"}, "combine", "density, alpha"),
+])
+def test_a_core_config_refuses_a_value_outside_its_range(cls, values, field, words):
+    from moenerf.config import ConfigError
+
+    with pytest.raises(ConfigError) as info:
+        cls(**values)
+    assert info.value.field == field and words in info.value.reason and "\n" not in str(info.value)
+    cls()  # while its defaults pass its own checks

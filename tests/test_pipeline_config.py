@@ -80,6 +80,13 @@ def test_the_issue_example_overrides_compose():
     (["scene=folder", "scene.path=does/not/exist"], "scene.path", "does not exist"),
     (["moe.lambda_aux=1e-3,1e-2"], "moe.lambda_aux", "sweep"),
     (["moe.top_k=[1,"], "overrides", ""),
+    # ranges are the core config dataclasses' own (moenerf.config), checked at composition
+    (["train.pretrain.steps=0"], "train.pretrain.steps", "integer >= 1"),
+    (["train.finetune.batch_rays=0"], "train.finetune.batch_rays", "integer >= 1"),
+    (["train.pretrain.carve_threshold=2"], "train.pretrain.carve_threshold", "[0, 1]"),
+    pytest.param(["eval.split=nope"], "eval.split", "train, val, test", marks=_slow),
+    pytest.param(["moe.weights=geometric"], "moe.weights", "paper, authors, uniform", marks=_slow),
+    pytest.param(["eval.chunk=0"], "eval.chunk", "integer >= 1", marks=_slow),
 ])
 def test_bad_overrides_name_the_field_and_the_reason(overrides, field, words):
     err = _error(overrides)
@@ -126,10 +133,14 @@ def test_schema_mirrors_the_core_configs():
     from moenerf.evaluate import EvalConfig
     from moenerf.train import TrainConfig
 
-    train = {f.name for f in fields(TrainConfig)}
-    evaluate = {f.name for f in fields(EvalConfig)}
-    assert {f.name for f in fields(TrainStageConf)} <= train
-    assert {f.name for f in fields(EvalConf)} - {"experts"} <= evaluate
+    from moenerf.moe import MoEConfig
+    from pipelines.config import MoEConf
+
+    # derived, not copied: every core field is a schema key (runtime ones are top-level settings)
+    train = {f.name for f in fields(TrainConfig) if not f.metadata.get("runtime")}
+    assert {f.name for f in fields(TrainStageConf)} == train and {"carve", "carve_threshold", "opacity_entropy_weight"} <= train
+    assert {f.name for f in fields(EvalConf)} - {"experts"} == {f.name for f in fields(EvalConfig)}
+    assert {f.name for f in fields(MoEConf)} - {"num_experts"} == {f.name for f in fields(MoEConfig)}
 
 
 def _compose_with_hydra(overrides):
@@ -162,5 +173,19 @@ def test_config_and_graph_import_without_torch_or_mlflow():
             "from pipelines.config import compose_config; from pipelines.graph import build_plan; "
             "build_plan(compose_config(['experiment=tiny'])); "
             "bad = [m for m in ('torch', 'mlflow', 'matplotlib') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_free_form_mappings_take_new_keys_without_plus():
+    cfg = compose_config(["experiment=tiny", "moe.gate.kind=linear", "expert.kwargs.tv_weight=0.1", "moe.filter={threshold:0.001}"])
+    assert cfg["moe"]["gate"]["kind"] == "linear" and cfg["moe"]["gate"]["resolution"] == 8  # merged into the preset's
+    assert cfg["expert"]["kwargs"]["tv_weight"] == 0.1 and cfg["moe"]["filter"] == {"threshold": 0.001}
+
+
+def test_the_config_package_has_no_import_circle_with_the_stages():
+    # results.py holds the readers both the report and the stages use: neither imports the other
+    code = ("import sys; import pipelines.report; bad = 'pipelines.stages' in sys.modules; "
+            "import pipelines.results; sys.exit(1 if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -34,11 +34,27 @@ def families() -> dict[str, type[Field]]:
     return dict(_REGISTRY)
 
 
-def build_field(family: str, **kwargs: Any) -> Field:
+def expert_options(family: str) -> dict[str, Any]:
+    """The constructor arguments a family takes, with their defaults (read from its signature,
+    so a new argument is known the day it is added; ``inspect.Parameter.empty``: required)."""
+    import inspect
+
     known = families()
     if family not in known:
         raise ValueError(f"unknown expert family {family!r}; known: {', '.join(sorted(known))}")
-    return known[family](**kwargs)
+    params = inspect.signature(known[family].__init__).parameters
+    return {n: p.default for n, p in params.items() if n != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}
 
 
-__all__ = ["Field", "register", "families", "build_field"]
+def build_field(family: str, **kwargs: Any) -> Field:
+    """A field of ``family``; an argument the family does not take is an error naming it and
+    listing the ones it takes (the constructor checks the values)."""
+    options = expert_options(family)
+    unknown = sorted(set(kwargs) - set(options))
+    if unknown:
+        raise ValueError(f"{unknown[0]}: unknown argument of the {family!r} expert family; "
+                         f"known: {', '.join(k for k in sorted(options) if k != 'aabb')}")
+    return families()[family](**kwargs)
+
+
+__all__ = ["Field", "register", "families", "build_field", "expert_options"]

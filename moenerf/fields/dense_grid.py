@@ -31,6 +31,7 @@ What we take of DVGO's recipe, and what we leave:
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any
 
 import torch
@@ -48,6 +49,29 @@ def grid_shape_for_budget(aabb: Tensor, num_voxels: int) -> list[int]:
     extent = (aabb[1] - aabb[0]).double()
     voxel = float((extent.prod() / num_voxels) ** (1.0 / 3.0))
     return [max(2, int(round(float(e) / voxel))) for e in extent]
+
+
+# lower bounds of the integer arguments: a grid of fewer than 2^3 voxels has no interior to
+# interpolate (the grid would silently be clamped to 2x2x2)
+_MIN_INT_ARGS = {"num_voxels": 8, "current_num_voxels": 8, "feature_channels": 1, "mlp_hidden": 1, "mlp_layers": 0,
+                 "view_freqs": 0}
+
+
+def _check_arguments(**args) -> None:
+    """One line naming the argument and what it allows (``num_voxels: must be an integer >= 8, got 0``)."""
+    for name, low in _MIN_INT_ARGS.items():
+        value = args[name]
+        if value is None and name == "current_num_voxels":
+            continue
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+            raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
+    if not 0 < args["alpha_init"] < 1:
+        raise ValueError(f"alpha_init: must be a number in (0, 1), got {args['alpha_init']!r}")
+    for name in ("lr_grid", "lr_mlp"):
+        if not args[name] > 0:
+            raise ValueError(f"{name}: must be a number > 0, got {args[name]!r}")
+    if not args["tv_weight"] >= 0:
+        raise ValueError(f"tv_weight: must be a number >= 0, got {args['tv_weight']!r}")
 
 
 @register("dense")
@@ -68,6 +92,9 @@ class DenseGridField(Field):
         tv_weight: float = 0.0,
     ) -> None:
         super().__init__(aabb)
+        _check_arguments(num_voxels=num_voxels, feature_channels=feature_channels, mlp_hidden=mlp_hidden,
+                         mlp_layers=mlp_layers, view_freqs=view_freqs, current_num_voxels=current_num_voxels,
+                         alpha_init=alpha_init, lr_grid=lr_grid, lr_mlp=lr_mlp, tv_weight=tv_weight)
         upsample_steps = [int(s) for s in upsample_steps]
         if current_num_voxels is None:
             current_num_voxels = int(num_voxels / 2 ** len(upsample_steps))
