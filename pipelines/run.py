@@ -275,4 +275,7 @@ def plan_for(overrides: list[str]) -> Plan:
 
 
 if __name__ == "__main__":
+    from pipelines.config.compose import force_free_form
+
+    sys.argv[1:] = force_free_form(sys.argv[1:])  # moe.gate.kind=linear without Hydra's '+', as compose_config takes it
     _hydra_main()()

@@ -39,7 +39,7 @@ def compose_config(overrides: list[str] | tuple[str, ...] = (), *, config_dir: s
 
     overrides = [str(o) for o in overrides]
     _reject_sweeps(overrides)
-    overrides = _force_free_form(overrides)
+    overrides = force_free_form(overrides)
     conf_dir = str(Path(config_dir or CONF_DIR).resolve())
     # the composed (not yet validated) dict is memoised per overrides and state of the config
     # tree; validation, which looks at the disk, always runs
@@ -68,7 +68,7 @@ def compose_config(overrides: list[str] | tuple[str, ...] = (), *, config_dir: s
     return validate(plain)
 
 
-def _force_free_form(overrides: list[str]) -> list[str]:
+def force_free_form(overrides: list[str]) -> list[str]:
     """``moe.gate.kind=linear`` as ``++moe.gate.kind=linear``: the free-form mappings hold keys
     the schema does not know, which Hydra's struct mode would refuse to add (their consumers
     check them: the gate spec, the expert's constructor)."""
