@@ -14,7 +14,6 @@ process uses :func:`compose_config` to validate a request before anything is que
 from pipelines.config.catalog import (
     CONF_DIR,
     DATASET_SCENE_OPTION,
-    FAMILIES_DIR,
     known_families,
     list_builtin_scenes,
     list_options,
@@ -40,7 +39,7 @@ from pipelines.config.schema import (
 from pipelines.config.validation import SCENE_KINDS, validate
 
 __all__ = [
-    "CONF_DIR", "DATASET_SCENE_OPTION", "FAMILIES_DIR", "PRIMARY_CONFIG", "SCHEMA_NAME", "SCENE_KINDS",
+    "CONF_DIR", "DATASET_SCENE_OPTION", "PRIMARY_CONFIG", "SCHEMA_NAME", "SCENE_KINDS",
     "ConfigValidationError", "DataConf", "EvalConf", "ExpertConf", "MoEConf", "PipelineConf", "SceneConf",
     "TrackingConf", "TrainConf", "TrainStageConf", "compose_config", "derived_schema", "expand_sweep", "flatten",
     "known_families", "list_builtin_scenes", "list_options", "moe_stage_options", "register_configs",

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import os
-import re
 from pathlib import Path
 from typing import Any
 
 # Where the config tree lives: the project's ``conf/`` next to this package.  A deployment
 # that installs the package elsewhere points MOENERF_CONF_DIR at its copy.
 CONF_DIR = Path(os.environ.get("MOENERF_CONF_DIR", Path(__file__).resolve().parents[2] / "conf"))
-FAMILIES_DIR = Path(__file__).resolve().parents[2] / "moenerf" / "fields"
 DATASET_SCENE_OPTION = "folder"
 
 
@@ -38,15 +36,8 @@ def list_builtin_scenes(config_dir: str | Path | None = None) -> list[dict[str, 
     return out
 
 
-_REGISTER = re.compile(r"""@register\(\s*["']([^"']+)["']\s*\)""")
-
-
 def known_families() -> list[str]:
-    """Expert families declared in ``moenerf/fields/*.py`` (read from the source, not imported:
-    importing would pull torch into the API process).  Empty if the sources are not found."""
-    if not FAMILIES_DIR.is_dir():
-        return []
-    names = set()
-    for path in FAMILIES_DIR.glob("*.py"):
-        names.update(_REGISTER.findall(path.read_text(errors="replace")))
-    return sorted(names)
+    """The expert families the core ships (:mod:`moenerf.registry`, torch-free)."""
+    from moenerf.registry import family_names
+
+    return family_names()
