@@ -11,6 +11,14 @@ an exclusive per-ray sum of optical depths taken in float64 and exponentiated
 -- a sum of non-negative numbers and an exp of a non-positive one, so it lies
 in [0, 1] and cannot underflow into NaN the way a cumulative *product* of
 (1 - alpha) followed by a division can.
+
+The exclusive sum is *segmented*: each ray's optical depths are laid out in
+their own row and summed along it, so a ray's transmittance is a function of
+that ray's samples alone, in value and in rounding -- a NaN or a very opaque
+ray elsewhere in the batch cannot reach it (a single cumulative sum over the
+batch with each ray's start subtracted lets both through).  The optical depth
+of a zero-length interval is 0 even where sigma is infinite (the integral over
+an empty interval), not inf * 0 = NaN.
 """
 
 from __future__ import annotations
@@ -120,21 +128,50 @@ def sample_uniform(
     return Samples(positions, dirs[ray_ids], ray_ids, t_mid, deltas, num_rays)
 
 
+def optical_depth(sigma: Tensor, deltas: Tensor) -> Tensor:
+    """tau = sigma * delta clamped to [0, MAX_OPTICAL_DEPTH]; 0 over a zero-length interval
+    even for sigma = +-inf (which would give inf * 0 = NaN).  A NaN sigma stays NaN so the
+    trainer's non-finite guard sees it."""
+    tau = sigma * deltas
+    tau = torch.where((deltas == 0) & torch.isinf(sigma), torch.zeros_like(tau), tau)
+    return tau.clamp(min=0, max=MAX_OPTICAL_DEPTH)
+
+
 def alpha_from_density(sigma: Tensor, deltas: Tensor) -> Tensor:
-    return -torch.expm1(-(sigma * deltas).clamp(min=0, max=MAX_OPTICAL_DEPTH))
+    return -torch.expm1(-optical_depth(sigma, deltas))
+
+
+def segmented_exclusive_sum(values: Tensor, ray_ids: Tensor, num_rays: int) -> Tensor:
+    """sum_{j<i, same ray} values_j for packed values sorted by ray, one row per ray.
+
+    The values fill a [num_rays, longest + 1] zero matrix row by row, sample k of a ray in
+    column k + 1, and are summed along the rows: column k then holds the sum of the ray's
+    first k samples, added in order, from that ray's values only -- no batch-wide running
+    total is subtracted, whose rounding and NaNs would leak between rays.  The padding costs
+    num_rays * longest elements, a few times the samples of a batch after skipping.
+    """
+    if values.numel() == 0:
+        return values.clone()
+    counts = torch.bincount(ray_ids, minlength=num_rays)
+    columns = torch.arange(int(counts.max()) + 1, device=values.device)
+    filled = columns[None, :] < counts[:, None]  # [R, W]: column k holds the ray's sample k
+    # sample k written one column later; masked_scatter fills row-major, i.e. in packed order
+    shifted = torch.zeros_like(filled)
+    shifted[:, 1:] = filled[:, :-1]
+    table = values.new_zeros(filled.shape).masked_scatter(shifted, values)
+    return table.cumsum(1).masked_select(filled)
+
+
+def transmittance_from_depth(tau: Tensor, ray_ids: Tensor, num_rays: int) -> Tensor:
+    """T_i = exp(-sum_{j<i, same ray} tau_j), the sum taken in float64, returned in tau's dtype."""
+    if tau.numel() == 0:
+        return tau.clone()
+    return torch.exp(-segmented_exclusive_sum(tau.to(torch.float64), ray_ids, num_rays)).to(tau.dtype)
 
 
 def transmittance(sigma: Tensor, deltas: Tensor, ray_ids: Tensor, num_rays: int) -> Tensor:
     """T_i = exp(-sum_{j<i, same ray} sigma_j delta_j) for packed samples sorted by ray."""
-    tau = (sigma * deltas).clamp(min=0, max=MAX_OPTICAL_DEPTH).to(torch.float64)
-    if tau.numel() == 0:
-        return tau.to(sigma.dtype)
-    inclusive = torch.cumsum(tau, 0)
-    counts = torch.bincount(ray_ids, minlength=num_rays)
-    starts = torch.cumsum(counts, 0) - counts
-    before = torch.cat([inclusive.new_zeros(1), inclusive])[starts]  # total optical depth before each ray
-    exclusive = (inclusive - tau - before[ray_ids]).clamp(min=0)
-    return torch.exp(-exclusive).to(sigma.dtype)
+    return transmittance_from_depth(optical_depth(sigma, deltas), ray_ids, num_rays)
 
 
 def segment_sum(values: Tensor, ray_ids: Tensor, num_rays: int) -> Tensor:
@@ -147,8 +184,8 @@ def composite(
 ) -> RenderOutput:
     """Eq. 1 over packed samples, plus depth, opacity and background compositing."""
     n = samples.num_rays
-    alpha = alpha_from_density(sigma, samples.deltas)
-    weights = transmittance(sigma, samples.deltas, samples.ray_ids, n) * alpha
+    tau = optical_depth(sigma, samples.deltas)
+    weights = transmittance_from_depth(tau, samples.ray_ids, n) * -torch.expm1(-tau)
     color = segment_sum(weights[:, None] * rgb, samples.ray_ids, n)
     opacity = segment_sum(weights, samples.ray_ids, n)
     depth = segment_sum(weights * samples.t, samples.ray_ids, n)

@@ -160,18 +160,24 @@ def test_every_sample_removed_renders_background_with_finite_gradients():
 
 
 def test_float32_and_float64_renders_agree():
+    # the bound docs/core.md states: per ray of n samples, colours and background in [0, 1],
+    # |rgb32 - rgb64| <= (n + 8) eps32 + (n + 8) eps64, absolute (no relative bound holds:
+    # see tests/test_render_numerics.py for the dark, nearly opaque rays that break one)
     torch.manual_seed(1)
     n, rays = 400, 20
     sigma = torch.rand(n, dtype=torch.float64) * 50
     rgb = torch.rand(n, 3, dtype=torch.float64)
     deltas = torch.full((n,), 0.02, dtype=torch.float64)
     ray_ids = torch.sort(torch.randint(0, rays, (n,))).values
+    sigma, rgb, deltas = sigma.float().double(), rgb.float().double(), deltas.float().double()  # the same inputs
     _, _, s64 = packed(sigma, deltas, ray_ids, rays, rgb, dtype=torch.float64)
     _, _, s32 = packed(sigma.float(), deltas.float(), ray_ids, rays, rgb.float())
     out64 = composite(rgb, sigma, s64, (1.0, 1.0, 1.0))
     out32 = composite(rgb.float(), sigma.float(), s32, (1.0, 1.0, 1.0))
-    rel = ((out32.rgb.double() - out64.rgb).abs() / out64.rgb.abs().clamp(min=1e-12)).max()
-    assert rel < 1e-5
+    counts = torch.bincount(ray_ids, minlength=rays).double()
+    tol = (counts + 8) * (torch.finfo(torch.float32).eps + torch.finfo(torch.float64).eps)
+    assert ((out32.rgb.double() - out64.rgb).abs().amax(1) <= tol).all()
+    assert ((out32.opacity.double() - out64.opacity).abs() <= tol).all()
 
 
 def test_gradients_reach_the_field_through_the_renderer():

@@ -106,7 +106,10 @@ class Combiner:
     def add(self, index: Tensor | None, weight: Tensor, sigma: Tensor, rgb: Tensor | None = None) -> None:
         """index: [n] point ids (None: all points in order); weight, sigma: [n]; rgb: [n, 3]."""
         weight = weight.to(self.mixed.dtype)
-        term = weight * self._density_term(sigma.to(self.mixed.dtype))
+        sigma = sigma.to(self.mixed.dtype)
+        # a gate weight of exactly 0 on an infinite density adds nothing (not 0 * inf = NaN)
+        sigma = torch.where((weight == 0) & torch.isinf(sigma), torch.zeros_like(sigma), sigma)
+        term = weight * self._density_term(sigma)
         if index is None:
             self.mixed = self.mixed + term
         else:
