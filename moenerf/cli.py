@@ -41,10 +41,11 @@ def _train_config(args) -> "Any":
     from moenerf.train import TrainConfig
 
     cfg = TrainConfig()
-    for name in ("steps", "batch_rays", "seed", "max_seconds", "checkpoint_every"):
+    for name in ("steps", "batch_rays", "seed", "max_seconds", "checkpoint_every", "checkpoint_seconds"):
         value = getattr(args, name, None)
         if value is not None:
             setattr(cfg, name, value)
+    cfg.nonfinite = getattr(args, "on_nonfinite", None) or cfg.nonfinite
     cfg.progress = not args.no_progress
     return cfg
 
@@ -117,17 +118,30 @@ def cmd_fit(args) -> int:
     train_cfg, eval_cfg = _train_config(args), _eval_config(args)
     run_config = {"data": str(Path(args.data)), "background": args.background, "downscale": args.downscale,
                   **what, "train": config_dict(train_cfg), "eval": vars(eval_cfg)}
+    _claim_run_folder(out, run_config, args.force_new)
     (out / RUN_CONFIG).write_text(json.dumps(run_config, indent=2))
     result = train_field(field, scene, train_cfg, out_dir=out)
     occupancy = result.occupancy.state_dict() if result.occupancy is not None else None
     save_checkpoint(out / FIELD_CHECKPOINT, result.field, train_step=result.final_step, occupancy=occupancy)
     training = {"start_step": result.start_step, "steps_run": result.steps_run, "final_step": result.final_step,
-                "train_seconds": result.total_seconds, "history": result.history}
+                "train_seconds": result.total_seconds, "skipped_steps": result.skipped_steps, "history": result.history}
     results = evaluate_field(result.field, scene, eval_cfg, out, extra={"config": run_config, "training": training},
                              occupancy=occupancy)
     print(format_table([summary_row(results, args.moe and "moe" or args.expert)]))
     print(f"renders: {out / 'renders'}   results: {out / 'results.json'}")
     return 0
+
+
+def _claim_run_folder(out: Path, run_config: dict, force_new: bool) -> None:
+    """Refuse a run folder made by another command (naming the differing keys); with
+    ``--force-new`` discard its resumable checkpoint instead, so training starts at step 0."""
+    from moenerf.runfolder import check_same_run
+    from moenerf.train import CHECKPOINT_NAME
+
+    if force_new:
+        (out / CHECKPOINT_NAME).unlink(missing_ok=True)
+        return
+    check_same_run(out / RUN_CONFIG, run_config)
 
 
 def cmd_evaluate(args) -> int:
@@ -232,7 +246,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--batch-rays", type=int)
     f.add_argument("--seed", type=int)
     f.add_argument("--max-seconds", type=float)
-    f.add_argument("--checkpoint-every", type=int)
+    f.add_argument("--checkpoint-every", type=int, help="checkpoint every N steps (besides every 10%% of the steps)")
+    f.add_argument("--checkpoint-seconds", type=float, help="checkpoint whenever this much training time passed (default 60)")
+    f.add_argument("--force-new", action="store_true",
+                   help="start over in an --out folder made by another command: its checkpoint is discarded")
+    f.add_argument("--on-nonfinite", choices=["stop", "skip"],
+                   help="a NaN/inf loss or gradient stops training (default) or drops that step, counted")
     f.add_argument("--background", default="white", choices=["white", "black"])
     f.add_argument("--downscale", type=int, default=1)
     common(f)

@@ -26,6 +26,7 @@ from moenerf.cost import FLOPS_CONVENTION, FlopMeter
 from moenerf.data.images import write_image
 from moenerf.data.scene import Scene
 from moenerf.fields.base import Field
+from moenerf.guards import NonFiniteError, check_finite_field
 from moenerf.metrics import IMAGE_METRIC_PROTOCOL, PARAMETER_CONVENTION, count_nonzero, load_lpips, lpips_or_none, psnr, ssim
 from moenerf.occupancy import OccupancyGrid
 from moenerf.render import RenderSettings, render_image
@@ -88,6 +89,7 @@ def evaluate_field(
     without it one is built from ``field.skip_density``."""
     cfg = cfg or EvalConfig()
     field.eval()
+    check_finite_field(field, "evaluation")  # a NaN field must not score (all its samples would be skipped)
     split = scene.split(cfg.split)
     n_views = split.num_images if cfg.max_images <= 0 else min(cfg.max_images, split.num_images)
     settings = render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold)
@@ -119,6 +121,9 @@ def evaluate_field(
             out = render_image(field, o, d, settings, occupancy, cfg.chunk)
         render_seconds += time.perf_counter() - t0
         total_samples += out["num_samples"]
+        if not bool(torch.isfinite(out["rgb"]).all()):
+            bad = int((~torch.isfinite(out["rgb"]).all(dim=-1)).sum())
+            raise NonFiniteError(f"evaluation: view {split.names[i]}: the field renders {bad} non-finite pixels")
         pred = out["rgb"].reshape(H, W, 3).clamp(0, 1).float().cpu().numpy()
         gt = split.images[i].numpy()
         name = Path(split.names[i]).name

@@ -44,7 +44,8 @@ class OccupancyGrid:
         alpha = alphas.reshape(1, 1, fine, fine, fine)
         alpha = F.max_pool3d(alpha, kernel_size=s, stride=s)  # per voxel
         alpha = F.max_pool3d(alpha, kernel_size=3, stride=1, padding=1)  # dilate
-        self.occupied = alpha[0, 0] > threshold
+        # a NaN density is occupied: skipping it as empty would hide a broken field
+        self.occupied = (alpha[0, 0] > threshold) | torch.isnan(alpha[0, 0])
         if self.carved is not None:
             self.occupied &= self.carved
         return float(self.occupied.float().mean())

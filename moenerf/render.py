@@ -201,13 +201,13 @@ def skip_empty(field, samples: Samples, threshold: float) -> Samples:
     if threshold <= 0 or len(samples) == 0:
         return samples
     alpha = alpha_from_density(field.skip_density(samples.positions), samples.deltas)
-    keep = alpha > threshold
+    keep = (alpha > threshold) | torch.isnan(alpha)  # a NaN is kept, to surface in the render, not skipped as empty
     samples, alpha = samples.select(keep), alpha[keep]
     if len(samples) == 0:
         return samples
     sigma_proxy = -torch.log1p(-alpha.clamp(max=1 - 1e-7)) / samples.deltas.clamp(min=1e-30)
     weights = transmittance(sigma_proxy, samples.deltas, samples.ray_ids, samples.num_rays) * alpha
-    return samples.select(weights > threshold)
+    return samples.select((weights > threshold) | torch.isnan(weights))
 
 
 def render_rays(

@@ -10,6 +10,7 @@ field's schedule changes its parameters, and refreshes an occupancy grid from
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass, field as dc_field
 from pathlib import Path
@@ -21,7 +22,8 @@ from tqdm.auto import tqdm
 from moenerf.cameras import ray_aabb_intersect
 from moenerf.data.scene import Scene
 from moenerf.fields.base import Field
-from moenerf.fields.checkpoint import field_from_record, field_record
+from moenerf.fields.checkpoint import CheckpointError, field_from_payload_record, field_record, read_payload
+from moenerf.guards import NonFiniteError, check_finite_field, gradient_problem, step_problem
 from moenerf.occupancy import OccupancyGrid
 from moenerf.render import RenderSettings, render_rays, step_from_voxels
 
@@ -34,8 +36,14 @@ class TrainConfig:
     learning rate is multiplied by over the whole run (exponential); step_ratio: sample step in
     voxels of the field's finest grid; skip_threshold: see RenderSettings; occupancy_every /
     occupancy_start: refresh period / first refresh of the empty-space grid (0 disables);
-    checkpoint_every: period of resumable checkpoints (0: only at the end); max_seconds: stop
-    early after this much training time (0: no limit); opacity_entropy_weight: weight of the
+    checkpoint_every: period of resumable checkpoints in steps (0: none by step count);
+    checkpoint_seconds: also one whenever this much training time passed since the last (0: off);
+    checkpoint_fraction: also one every this fraction of ``steps`` (0: off) -- with the defaults
+    a run killed at any point past its first tenth or first minute leaves a checkpoint to resume;
+    max_seconds: stop early after this much training time (0: no limit); nonfinite: what a
+    non-finite loss or gradient does, "stop" (raise :class:`~moenerf.guards.NonFiniteError`
+    naming the step, the loss terms and the tensor) or "skip" (drop that step's update, count
+    it in ``TrainResult.skipped_steps``, go on); opacity_entropy_weight: weight of the
     binary entropy of each ray's opacity (DVGO's ``weight_entropy_last``), which drives the
     density of empty space towards zero so the occupancy grid can skip it."""
 
@@ -52,6 +60,9 @@ class TrainConfig:
     carve_threshold: float = 0.02
     opacity_entropy_weight: float = 1e-3
     checkpoint_every: int = 1000
+    checkpoint_seconds: float = 60.0
+    checkpoint_fraction: float = 0.1
+    nonfinite: str = "stop"
     log_every: int = 50
     seed: int = 0
     progress: bool = True
@@ -70,6 +81,7 @@ class TrainResult:
     # the empty-space grid the field was trained with: it travels with the field (as TensoRF's
     # alpha mask does), because space it marks empty was never trained and may hold fog
     occupancy: OccupancyGrid | None = None
+    skipped_steps: int = 0  # steps whose update was dropped for a non-finite loss or gradient
 
 
 def render_settings_for(field: Field, scene: Scene, step_ratio: float, skip_threshold: float) -> RenderSettings:
@@ -106,10 +118,16 @@ def _set_lr(optimizer: torch.optim.Optimizer, step: int, cfg: TrainConfig) -> No
         g["lr"] = g["initial_lr"] * factor
 
 
-def save_training_state(path: Path, field: Field, optimizer, step: int, seconds: float, occupancy, history, generator) -> None:
+NONFINITE_POLICIES = ("stop", "skip")
+STATE_KEYS = ("field", "optimizer", "step", "seconds", "occupancy", "history", "rng")
+
+
+def save_training_state(path: Path, field: Field, optimizer, step: int, seconds: float, occupancy, history, generator,
+                        skipped: int = 0) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format_version": 1,
+        "skipped_steps": skipped,
         "field": field_record(field),
         "optimizer": optimizer.state_dict(),
         "step": step,
@@ -123,6 +141,29 @@ def save_training_state(path: Path, field: Field, optimizer, step: int, seconds:
     tmp.replace(path)  # atomic: a kill mid-write leaves the previous checkpoint intact
 
 
+def load_training_state(path: Path, field: Field, device) -> dict[str, Any]:
+    """The checkpoint at ``path`` with its field rebuilt (``state["field"]``), refused in one line
+    when the file is torn or when it holds another kind of field than the one asked to train."""
+    state = read_payload(path, STATE_KEYS)
+    record = state["field"]
+    wanted = {"class": f"{type(field).__module__}.{type(field).__qualname__}", "kwargs": field.init_kwargs()}
+    if isinstance(record, dict) and record.get("class") != wanted["class"]:
+        raise CheckpointError(f"{path}: holds a {record.get('family', record.get('class'))} field, not the "
+                              f"{field.family} being trained; use another output folder or start over")
+    state["field"] = field_from_payload_record(record, device, path)
+    return state
+
+
+def _checkpoint_due(cfg: TrainConfig, step: int, since_last: float) -> bool:
+    if step >= cfg.steps:
+        return False  # the final checkpoint follows the loop
+    if cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0:
+        return True
+    if cfg.checkpoint_fraction > 0 and step % max(1, math.ceil(cfg.steps * cfg.checkpoint_fraction)) == 0:
+        return True
+    return cfg.checkpoint_seconds > 0 and since_last >= cfg.checkpoint_seconds
+
+
 def train_field(
     field: Field,
     scene: Scene,
@@ -130,25 +171,33 @@ def train_field(
     out_dir: str | Path | None = None,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
 ) -> TrainResult:
-    """Train ``field`` on ``scene``'s train split.  With ``out_dir``, checkpoints every
-    ``cfg.checkpoint_every`` steps and at the end, and resumes from ``out_dir/checkpoint.pt``
-    when one exists (the returned field is then the resumed one)."""
+    """Train ``field`` on ``scene``'s train split.  With ``out_dir``, checkpoints as
+    ``cfg.checkpoint_*`` say and at the end, and resumes from ``out_dir/checkpoint.pt`` when one
+    exists (the returned field is then the resumed one; a line on stderr says so)."""
+    if cfg.nonfinite not in NONFINITE_POLICIES:
+        raise ValueError(f"nonfinite must be one of {', '.join(NONFINITE_POLICIES)}, got {cfg.nonfinite!r}")
     device = field.aabb.device
     generator = torch.Generator(device="cpu").manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     ckpt_path = Path(out_dir) / CHECKPOINT_NAME if out_dir is not None else None
 
-    start_step, prior_seconds, history, occupancy = 0, 0.0, [], None
+    start_step, prior_seconds, history, occupancy, skipped = 0, 0.0, [], None, 0
     optimizer = build_optimizer(field)
     if ckpt_path is not None and ckpt_path.is_file():
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        field = field_from_record(state["field"], device)
+        state = load_training_state(ckpt_path, field, device)
+        field = state["field"]
         optimizer = build_optimizer(field)
-        optimizer.load_state_dict(state["optimizer"])
+        try:
+            optimizer.load_state_dict(state["optimizer"])
+            generator.set_state(state["rng"])
+        except (ValueError, KeyError, RuntimeError, TypeError) as e:
+            raise CheckpointError(f"{ckpt_path}: optimizer state does not fit the field ({' '.join(str(e).split())[:120]})") from None
         start_step, prior_seconds, history = state["step"], state["seconds"], state["history"]
-        generator.set_state(state["rng"])
+        skipped = int(state.get("skipped_steps", 0))
         if state["occupancy"] is not None:
             occupancy = OccupancyGrid.from_state_dict(state["occupancy"])
+        print(f"moenerf: resuming from step {start_step} of {cfg.steps} ({ckpt_path})", file=sys.stderr, flush=True)
+    check_finite_field(field, "training" if start_step == 0 else f"resumed training at step {start_step}")
     if occupancy is None and cfg.carve and cfg.occupancy_resolution > 0:
         split = scene.split("train")
         if bool((split.alphas <= cfg.carve_threshold).any()):
@@ -165,6 +214,7 @@ def train_field(
     step = start_step
     bar = tqdm(total=cfg.steps, initial=start_step, disable=not cfg.progress, desc=f"train {field.family}", dynamic_ncols=True)
     window_rays, window_t = 0, time.perf_counter()
+    last_checkpoint = t_begin
     try:
         while step < cfg.steps:
             if field.update_schedule(step):
@@ -190,9 +240,18 @@ def train_field(
                 losses["opacity_entropy"] = cfg.opacity_entropy_weight * entropy
             loss = mse + sum(losses.values()) if losses else mse
             optimizer.zero_grad(set_to_none=True)
-            if loss.requires_grad:  # every sample of the batch may have been skipped: nothing to learn
+            terms = {"mse": mse, **losses}
+            problem = step_problem(step, loss, terms, field, f"training {field.family}")
+            if problem is None and loss.requires_grad:  # every sample may have been skipped: nothing to learn
                 loss.backward()
-                optimizer.step()
+                problem = gradient_problem(step, loss, terms, field)
+                if problem is None:
+                    optimizer.step()
+            if problem is not None:
+                if cfg.nonfinite == "stop":
+                    raise NonFiniteError(problem + ' (fit --on-nonfinite skip drops such steps instead)')
+                skipped += 1
+                optimizer.zero_grad(set_to_none=True)
             step += 1
             window_rays += cfg.batch_rays
 
@@ -207,6 +266,7 @@ def train_field(
                     "rays_per_s": window_rays / max(now - window_t, 1e-9),
                     "samples_per_ray": len(out.samples) / cfg.batch_rays,
                     "seconds": prior_seconds + now - t_begin,
+                    "skipped_steps": skipped,
                     **{f"loss/{k}": float(v.detach()) for k, v in losses.items()},
                     **{f"stat/{k}": v for k, v in stats.items()},
                 }
@@ -218,17 +278,20 @@ def train_field(
                 bar.set_postfix(loss=f"{record['loss']:.4f}", psnr=f"{psnr:.2f}", rays_s=f"{record['rays_per_s']:.0f}")
                 window_rays, window_t = 0, now
             bar.update(1)
-            if ckpt_path is not None and cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0 and step < cfg.steps:
-                save_training_state(ckpt_path, field, optimizer, step, prior_seconds + time.perf_counter() - t_begin, occupancy, history, generator)
+            if ckpt_path is not None and _checkpoint_due(cfg, step, time.perf_counter() - last_checkpoint):
+                save_training_state(ckpt_path, field, optimizer, step, prior_seconds + time.perf_counter() - t_begin,
+                                    occupancy, history, generator, skipped)
+                last_checkpoint = time.perf_counter()
             if cfg.max_seconds > 0 and prior_seconds + time.perf_counter() - t_begin >= cfg.max_seconds:
                 break
     finally:
         bar.close()
     seconds = time.perf_counter() - t_begin
     if ckpt_path is not None:
-        save_training_state(ckpt_path, field, optimizer, step, prior_seconds + seconds, occupancy, history, generator)
+        save_training_state(ckpt_path, field, optimizer, step, prior_seconds + seconds, occupancy, history, generator, skipped)
     field.eval()
-    return TrainResult(field, start_step, step - start_step, step, seconds, prior_seconds + seconds, history, occupancy)
+    return TrainResult(field, start_step, step - start_step, step, seconds, prior_seconds + seconds, history, occupancy,
+                       skipped)
 
 
 def config_dict(cfg: TrainConfig) -> dict[str, Any]:
