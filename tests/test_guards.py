@@ -1,0 +1,121 @@
+"""Non-finite guards: training stops (or skips, counted) at the first NaN/inf loss or gradient,
+naming the step, the loss terms and the tensor; evaluation refuses a non-finite field."""
+
+import pytest
+import torch
+
+from moenerf.evaluate import EvalConfig, evaluate_field
+from moenerf.fields import build_field
+from moenerf.guards import NonFiniteError
+from moenerf.moe import MoEConfig, build_moe
+from moenerf.train import TrainConfig, train_field
+
+from scenes import make_scene
+from test_moe_helpers import dense_experts
+
+SCENE = make_scene(n_train=2, n_test=1, size=8)
+
+
+def cfg(**kw):
+    base = dict(steps=8, batch_rays=64, log_every=1, progress=False, occupancy_every=0, checkpoint_every=0,
+                checkpoint_fraction=0.0, checkpoint_seconds=0.0, carve=False)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def dense():
+    torch.manual_seed(0)
+    return build_field("dense", aabb=SCENE.aabb.tolist(), num_voxels=8**3, mlp_hidden=8, upsample_steps=[])
+
+
+def nan_after(field, first_bad_call: int):
+    """The field's forward returns NaN colour from its ``first_bad_call``-th call on."""
+    original, calls = field.forward, {"n": 0}
+
+    def forward(x, d):
+        rgb, sigma = original(x, d)
+        calls["n"] += 1
+        return (rgb * float("nan") if calls["n"] >= first_bad_call else rgb), sigma
+
+    field.forward = forward
+    return field
+
+
+def nan_gradient(field):
+    """Finite outputs, NaN gradient: 0 * sqrt'(0) = 0 * inf."""
+    original = field.forward
+    p = next(field.density_grid.parameters())
+
+    def forward(x, d):
+        rgb, sigma = original(x, d)
+        return rgb, sigma + 0.0 * torch.sqrt(p.sum() - p.sum().detach())
+
+    field.forward = forward
+    return field
+
+
+def test_training_stops_at_the_first_non_finite_loss_naming_step_and_terms():
+    field = nan_after(dense(), first_bad_call=4)
+    with pytest.raises(NonFiniteError, match=r"step 3: non-finite mse.*mse=nan"):
+        train_field(field, SCENE, cfg())
+    assert all(torch.isfinite(p).all() for p in field.parameters())  # no NaN update was applied
+
+
+def test_training_stops_at_a_non_finite_gradient_naming_the_tensor():
+    field = nan_gradient(dense())
+    with pytest.raises(NonFiniteError, match=r"step 0: non-finite gradient of density_grid\.grid"):
+        train_field(field, SCENE, cfg())
+
+
+def test_skip_drops_the_step_counts_it_and_goes_on(tmp_path):
+    field = nan_after(dense(), first_bad_call=4)  # every step from the 4th on is NaN
+    result = train_field(field, SCENE, cfg(nonfinite="skip"), out_dir=tmp_path)
+    assert result.final_step == 8 and result.skipped_steps == 5
+    assert result.history[-1]["skipped_steps"] == 5
+    assert all(torch.isfinite(p).all() for p in result.field.parameters())
+
+
+def test_training_refuses_a_field_with_nan_parameters():
+    field = dense()
+    with torch.no_grad():
+        field.density_grid.grid[..., :2] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"density_grid\.grid \(\d+ of \d+ values\)"):
+        train_field(field, SCENE, cfg())
+
+
+def test_evaluation_refuses_a_field_whose_parameters_are_all_nan():
+    field = dense()
+    with torch.no_grad():
+        for p in field.parameters():
+            p.fill_(float("nan"))
+    with pytest.raises(NonFiniteError, match="evaluation: the field holds non-finite values"):
+        evaluate_field(field, SCENE, EvalConfig(occupancy_resolution=8, write_renders=False))
+
+
+def test_evaluation_refuses_a_field_that_renders_nan():
+    field = nan_after(dense(), first_bad_call=1)
+    with pytest.raises(NonFiniteError, match=r"view .*non-finite pixels"):
+        evaluate_field(field, SCENE, EvalConfig(occupancy_resolution=8, write_renders=False))
+
+
+def test_a_mixture_with_a_partly_nan_expert_stops():
+    experts = dense_experts()
+    moe = build_moe(experts, MoEConfig(top_k=2, gate={"resolution": 8}))
+    with torch.no_grad():
+        grid = moe.experts[1].density_grid.grid
+        grid[..., : grid.shape[-1] // 2] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"experts\.1\.density_grid"):
+        train_field(moe, SCENE, cfg(steps=3))
+
+
+def test_a_mixture_with_one_nan_gate_logit_stops():
+    moe = build_moe(dense_experts(), MoEConfig(top_k=2, gate={"resolution": 8}))
+    original = moe.gate.logits
+
+    def logits(xn, d=None):
+        out = original(xn, d)
+        return torch.cat([out[:1] * float("nan"), out[1:]]) if out.shape[0] else out
+
+    moe.gate.logits = logits
+    with pytest.raises(NonFiniteError, match=r"step 0: non-finite"):
+        train_field(moe, SCENE, cfg(steps=3))
