@@ -61,10 +61,10 @@ def _eval_config(args) -> "Any":
     return cfg
 
 
-def _load_scene(data: str, background: str, downscale: int):
+def _load_scene(data: str, background: str, downscale: int, mixed_images: str = "refuse"):
     from moenerf.data.blender import load_blender
 
-    return load_blender(data, background=background, downscale=downscale)
+    return load_blender(data, background=background, downscale=downscale, mixed_images=mixed_images)
 
 
 def cmd_simulate(args) -> int:
@@ -105,7 +105,7 @@ def cmd_fit(args) -> int:
     from moenerf.train import config_dict, train_field
 
     torch.manual_seed(args.seed or 0)
-    scene = _load_scene(args.data, args.background, args.downscale)
+    scene = _load_scene(args.data, args.background, args.downscale, args.mixed_images)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.moe:
@@ -117,6 +117,7 @@ def cmd_fit(args) -> int:
     field = field.to(args.device)
     train_cfg, eval_cfg = _train_config(args), _eval_config(args)
     run_config = {"data": str(Path(args.data)), "background": args.background, "downscale": args.downscale,
+                  "mixed_images": args.mixed_images,
                   **what, "train": config_dict(train_cfg), "eval": vars(eval_cfg)}
     _claim_run_folder(out, run_config, args.force_new)
     (out / RUN_CONFIG).write_text(json.dumps(run_config, indent=2))
@@ -154,7 +155,8 @@ def cmd_evaluate(args) -> int:
         raise FileNotFoundError(f"{run} is not a run folder: {RUN_CONFIG} is missing")
     run_config = json.loads(config_path.read_text())
     field, extra = load_checkpoint(run / FIELD_CHECKPOINT, args.device)
-    scene = _load_scene(args.data or run_config["data"], run_config["background"], run_config["downscale"])
+    scene = _load_scene(args.data or run_config["data"], run_config["background"], run_config["downscale"],
+                        run_config.get("mixed_images", "refuse"))
     eval_cfg = EvalConfig(**run_config.get("eval", {}))
     if args.eval_max_images is not None:
         eval_cfg.max_images = args.eval_max_images
@@ -254,6 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a NaN/inf loss or gradient stops training (default) or drops that step, counted")
     f.add_argument("--background", default="white", choices=["white", "black"])
     f.add_argument("--downscale", type=int, default=1)
+    f.add_argument("--mixed-images", choices=["refuse", "allow"], default="refuse",
+                   help="images of one dataset in different channels/bit depths: refuse (default) or read "
+                        "each by its own channels (no alpha: opaque)")
     common(f)
     f.set_defaults(func=cmd_fit)
 

@@ -149,7 +149,7 @@ def evaluate_field(
         "evaluated_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "scene": {"name": scene.name, "split": cfg.split, "num_images": n_views, "height": H, "width": W,
                   "background": list(scene.background), "near": scene.near, "far": scene.far,
-                  "aabb": scene.aabb.tolist()},
+                  "aabb": scene.aabb.tolist(), "images": scene.meta.get("images")},
         "field": {"family": field.family, "resolution": field.resolution(), "init_kwargs_keys": sorted(field.init_kwargs())},
         "metrics": {
             "psnr": _stats([r["psnr"] for r in per_image]),

@@ -244,7 +244,7 @@ def test_size_mismatch(dataset):
 
 def test_rgb_and_grey_images_count_as_opaque(dataset):
     write_image(dataset / "val" / "r_0.png", np.full((8, 8, 3), 0.25))
-    scene = load_blender(dataset, background="black")
+    scene = load_blender(dataset, background="black", mixed_images="allow")  # one RGB among RGBA: by option only
     assert torch.all(scene.split("val").alphas == 1.0)
     assert torch.allclose(scene.split("val").images, torch.tensor(64 / 255.0))
 

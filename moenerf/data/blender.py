@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from moenerf.data.image_formats import check_image_formats
 from moenerf.data.images import ImageReadError, read_image, write_image
 from moenerf.data.scene import Scene, Split
 
@@ -271,6 +272,7 @@ def load_blender(
     splits: Sequence[str] = ("train", "val", "test"),
     near: float | None = None,
     far: float | None = None,
+    mixed_images: str = "refuse",
 ) -> Scene:
     """Load a Blender-format folder into a :class:`Scene` (images composited on ``background``).
 
@@ -338,6 +340,8 @@ def load_blender(
         "aabb_source": aabb_source,
         "missing_splits": missing,
         "json": {name: extra for name, extra in extras.items()},
+        "images": check_image_formats(((f"{root / f'transforms_{sp}.json'}: frame {i} ({n})", _frame_image_path(root, n))
+                                       for sp, d in loaded.items() for i, n in enumerate(d["names"])), mixed_images),
     }
     return Scene(
         name=root.resolve().name,

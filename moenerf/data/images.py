@@ -104,3 +104,17 @@ def write_image(path: str | Path, array: np.ndarray, *, bits: int | None = None)
             raise ImageWriteError(f"{path}: write failed: {_one_line(out.geterror())}")
     finally:
         out.close()
+
+
+def image_header(path: str | Path) -> tuple[int, str]:
+    """(channel count, pixel type such as "uint8", "uint16", "half") from the file's header,
+    without decoding the pixels."""
+    path = Path(path)
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ImageReadError(f"{path}: cannot open image: {_one_line(oiio.geterror())}")
+    try:
+        spec = inp.spec()
+        return int(spec.nchannels), str(spec.format)
+    finally:
+        inp.close()
