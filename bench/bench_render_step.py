@@ -9,7 +9,9 @@ Two measurements, each the median of ``--steps`` runs after ``--warmup``:
   object's surface), one full trainer step: ``render_rays`` with jitter + MSE + backward +
   Adam (``moenerf.train.build_optimizer``).
 
-"batch-wide" swaps in the previous implementation (one cumsum over the whole batch, each
+"segmented + guards" adds the trainer's non-finite guards to the train step (the loss checked
+before backward, every gradient after it: ``moenerf.guards``).  "batch-wide" swaps in the
+previous implementation (one cumsum over the whole batch, each
 ray's start subtracted) for ``transmittance_from_depth``; everything else is the same code.
 
     .venv/bin/python bench/bench_render_step.py                  # 4096 rays, 1 thread
@@ -31,6 +33,7 @@ from _common import print_table  # noqa: E402
 
 import moenerf.render as render  # noqa: E402
 from moenerf.fields import build_field  # noqa: E402
+from moenerf.guards import gradient_problem, step_problem  # noqa: E402
 from moenerf.render import RenderSettings, Samples, composite, render_rays, step_from_voxels  # noqa: E402
 from moenerf.train import build_optimizer  # noqa: E402
 
@@ -50,7 +53,7 @@ def batch_wide(tau: torch.Tensor, ray_ids: torch.Tensor, num_rays: int) -> torch
     return torch.exp(-(inclusive - tau - before[ray_ids]).clamp(min=0)).to(torch.float32)
 
 
-IMPLS = {"segmented": SEGMENTED, "batch-wide": batch_wide}
+IMPLS = {"segmented": SEGMENTED, "segmented + guards": SEGMENTED, "batch-wide": batch_wide}
 
 
 def packed_batch(rays: int, max_len: int, gen: torch.Generator):
@@ -114,7 +117,12 @@ def main() -> None:
                 out = render_rays(field, o, d, settings, None, jitter)
                 loss = torch.mean((out.rgb - target) ** 2)
                 optimizer.zero_grad(set_to_none=True)
+                guarded = name.endswith("guards")
+                if guarded:
+                    assert step_problem(i, loss, {"mse": loss}, field, "bench") is None
                 loss.backward()
+                if guarded:
+                    assert gradient_problem(i, loss, {"mse": loss}, field) is None
                 optimizer.step()
                 t2 = time.perf_counter()
             finally:
@@ -135,7 +143,7 @@ def main() -> None:
             "composite samples": len(samples),
             "train samples/step": statistics.median(points[name]),
         })
-    base = rows[1]
+    base = rows[-1]
     for r in rows:
         r["composite / batch-wide"] = r["composite fwd+bwd ms"] / base["composite fwd+bwd ms"]
         r["train / batch-wide"] = r["train step ms"] / base["train step ms"]
