@@ -135,12 +135,15 @@ def cmd_fit(args) -> int:
 
 def _claim_run_folder(out: Path, run_config: dict, force_new: bool) -> None:
     """Refuse a run folder made by another command (naming the differing keys); with
-    ``--force-new`` discard its resumable checkpoint instead, so training starts at step 0."""
+    ``--force-new`` discard its checkpoint, field and results instead (so the folder never
+    shows one run's results under another's config) and train from step 0."""
+    from moenerf.evaluate import RESULTS_NAME
     from moenerf.runfolder import check_same_run
     from moenerf.train import CHECKPOINT_NAME
 
     if force_new:
-        (out / CHECKPOINT_NAME).unlink(missing_ok=True)
+        for name in (CHECKPOINT_NAME, FIELD_CHECKPOINT, RESULTS_NAME):
+            (out / name).unlink(missing_ok=True)
         return
     check_same_run(out / RUN_CONFIG, run_config)
 

@@ -39,9 +39,11 @@ def _normal(key: str, value: Any) -> Any:
 
 
 def config_differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
-    """Dotted keys whose values differ (or exist on one side only), neutral keys left out."""
+    """Dotted keys whose values differ or that only the old config has, neutral keys left out.
+    A key only the new config has is a setting an older version did not record: not a
+    difference (another command still differs elsewhere: ``expert`` against ``experts``...)."""
     a, b = _flatten(json.loads(json.dumps(old))), _flatten(json.loads(json.dumps(new)))
-    keys = sorted(set(a) | set(b))
+    keys = sorted(a)
     return [k for k in keys
             if k not in NEUTRAL_KEYS and not k.startswith(NEUTRAL_PREFIXES)
             and _normal(k, a.get(k, "<absent>")) != _normal(k, b.get(k, "<absent>"))]
@@ -61,7 +63,7 @@ def check_same_run(run_json: Path, new: dict[str, Any]) -> None:
         more = f" and {len(diff) - 4} more" if len(diff) > 4 else ""
         raise RunFolderMismatch(
             f"{run_json.parent}: this run folder was made by another command, differing in {shown}{more}; "
-            "use another --out, or --force-new to discard its checkpoint and start over"
+            "use another --out, or --force-new to discard its checkpoint and results and start over"
         )
 
 

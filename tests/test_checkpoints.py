@@ -127,3 +127,14 @@ def test_a_run_folder_refuses_another_command_unless_force_new(tmp_path, capsys)
     results = json.loads((run / "results.json").read_text())
     assert results["config"]["expert"] == "tensorf" and results["field"]["family"] == "tensorf"
     assert results["training"]["start_step"] == 0
+
+
+def test_config_differences_name_keys_and_ignore_reporting_settings():
+    from moenerf.runfolder import config_differences
+
+    old = {"data": "d", "expert": "dense", "expert_kwargs": {"num_voxels": 512}, "train": {"steps": 4, "log_every": 50},
+           "eval": {"max_images": 0}}
+    same = {**old, "train": {"steps": 4, "log_every": 1}, "eval": {"max_images": 2}, "added_later": 1}
+    assert config_differences(old, same) == []
+    other = {**old, "expert": "tensorf", "expert_kwargs": {}, "train": {"steps": 8, "log_every": 50}}
+    assert config_differences(old, other) == ["expert", "expert_kwargs.num_voxels", "train.steps"]
