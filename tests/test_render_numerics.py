@@ -12,7 +12,7 @@ transmittance's relative error from the rounded optical depths sums to <= eps/2 
 (sum_i T_i alpha_i x_i <= integral of x e^-x = 1), and summing n terms adds <= (n - 1) eps/2;
 opacity alike, then 1 - opacity, the background product and the final add.  No *relative*
 bound holds: a dark, nearly opaque ray over a white background is a small number made of
-a large cancellation (1 - opacity), e.g. 1.7e-4 relative in float32 at 2e-7 absolute.
+a large cancellation (1 - opacity): the dark-ray test below is 9e-4 off relative in float32.
 """
 
 import math
