@@ -138,3 +138,30 @@ def test_config_differences_name_keys_and_ignore_reporting_settings():
     assert config_differences(old, same) == []
     other = {**old, "expert": "tensorf", "expert_kwargs": {}, "train": {"steps": 8, "log_every": 50}}
     assert config_differences(old, other) == ["expert", "expert_kwargs.num_voxels", "train.steps"]
+
+
+@pytest.mark.slow  # two CLI processes (torch import each)
+def test_kill_9_during_a_400_step_fit_with_default_flags_resumes(tmp_path):
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "moenerf", "fit", str(FIXTURE), "--out", str(run), "--steps", "400", "--batch-rays", "32",
+           "--set", "num_voxels=512", "--set", "mlp_hidden=8", "--no-progress", "--eval-max-images", "1"]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1]), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while not (run / CHECKPOINT_NAME).is_file() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert proc.poll() is None, "the fit ended before its first checkpoint could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    step = int(re.search(r"resuming from step (\d+) of 400", again.stderr).group(1))
+    assert 0 < step < 400
+    assert json.loads((run / "results.json").read_text())["training"]["start_step"] == step
