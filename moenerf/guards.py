@@ -52,12 +52,13 @@ def nonfinite_gradients(module: nn.Module) -> list[tuple[str, int, int]]:
     norms = torch._foreach_norm([g for _, g in named])
     if bool(torch.isfinite(torch.stack(norms)).all()):
         return []
+    # the norm can also overflow on finite values: only tensors holding a NaN/inf are named,
+    # and none named means no error
     bad = []
     for name, g in named:
         count = int((~torch.isfinite(g)).sum())
         if count:
             bad.append((name, count, g.numel()))
-    # a finite gradient whose norm overflows is not an error of the gradient itself
     return bad
 
 

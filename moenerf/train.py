@@ -146,8 +146,8 @@ def load_training_state(path: Path, field: Field, device) -> dict[str, Any]:
     when the file is torn or when it holds another kind of field than the one asked to train."""
     state = read_payload(path, STATE_KEYS)
     record = state["field"]
-    wanted = {"class": f"{type(field).__module__}.{type(field).__qualname__}", "kwargs": field.init_kwargs()}
-    if isinstance(record, dict) and record.get("class") != wanted["class"]:
+    wanted = f"{type(field).__module__}.{type(field).__qualname__}"
+    if isinstance(record, dict) and record.get("class") != wanted:
         raise CheckpointError(f"{path}: holds a {record.get('family', record.get('class'))} field, not the "
                               f"{field.family} being trained; use another output folder or start over")
     state["field"] = field_from_payload_record(record, device, path)
@@ -249,7 +249,7 @@ def train_field(
                     optimizer.step()
             if problem is not None:
                 if cfg.nonfinite == "stop":
-                    raise NonFiniteError(problem + ' (fit --on-nonfinite skip drops such steps instead)')
+                    raise NonFiniteError(problem + " (nonfinite='skip', fit --on-nonfinite skip, drops such steps instead)")
                 skipped += 1
                 optimizer.zero_grad(set_to_none=True)
             step += 1
