@@ -119,3 +119,23 @@ def test_a_mixture_with_one_nan_gate_logit_stops():
     moe.gate.logits = logits
     with pytest.raises(NonFiniteError, match=r"step 0: non-finite"):
         train_field(moe, SCENE, cfg(steps=3))
+
+
+def test_cli_evaluate_of_an_all_nan_field_is_a_one_line_error(tmp_path, capsys):
+    import json
+    from pathlib import Path
+
+    from moenerf.cli import main
+    from moenerf.fields.checkpoint import save_checkpoint
+
+    fixture = Path(__file__).parent / "fixtures" / "handmade_blender"
+    field = dense()
+    with torch.no_grad():
+        for p in field.parameters():
+            p.fill_(float("nan"))
+    (tmp_path / "run.json").write_text(json.dumps({"data": str(fixture), "background": "white", "downscale": 1}))
+    save_checkpoint(tmp_path / "field.pt", field, train_step=1, occupancy=None)
+    assert main(["evaluate", str(tmp_path), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the field holds non-finite values in" in err[0]
+    assert not (tmp_path / "results.json").exists()
