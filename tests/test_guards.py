@@ -139,3 +139,25 @@ def test_cli_evaluate_of_an_all_nan_field_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "the field holds non-finite values in" in err[0]
     assert not (tmp_path / "results.json").exists()
+
+
+def test_nan_gate_logits_at_a_few_points_reach_only_their_rays():
+    from moenerf.render import RenderSettings, render_rays
+
+    moe = build_moe(dense_experts(), MoEConfig(top_k=2, gate={"resolution": 8}))
+    original = moe.gate.logits
+
+    def logits(xn, d=None):
+        out = original(xn, d)
+        return torch.cat([out[:3] * float("nan"), out[3:]]) if out.shape[0] > 3 else out
+
+    moe.gate.logits = logits
+    gen = torch.Generator().manual_seed(0)
+    o = torch.nn.functional.normalize(torch.randn(256, 3, generator=gen), dim=-1) * 3.0
+    d = torch.nn.functional.normalize(torch.randn(256, 3, generator=gen) * 0.2 - o, dim=-1)
+    with torch.no_grad():
+        out = render_rays(moe, o, d, RenderSettings(0.05, 0.1, 6.0, skip_threshold=0.0))
+    # three poisoned points (the first three the gate receives after the density filter) lie
+    # on at most three rays; a batch-wide transmittance sum made every later ray NaN too
+    bad_rays = int(torch.isnan(out.rgb).any(dim=-1).sum())
+    assert 1 <= bad_rays <= 3
