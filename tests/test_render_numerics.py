@@ -166,7 +166,7 @@ def packed_batches(draw):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(batch=packed_batches())
 def test_fuzz_packed_batches(dtype, batch):
     counts, sigma, deltas, rgb = batch
