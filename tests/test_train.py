@@ -13,7 +13,8 @@ SCENE = make_scene(n_train=8, n_test=2, size=16)
 
 
 def cfg(**kw):
-    base = dict(steps=60, batch_rays=256, log_every=10, progress=False, occupancy_every=0, checkpoint_every=0)
+    base = dict(steps=60, batch_rays=256, log_every=10, progress=False, occupancy_every=0, checkpoint_every=0,
+                checkpoint_fraction=0.0, checkpoint_seconds=0.0)  # only the checkpoints a test asks for
     base.update(kw)
     return TrainConfig(**base)
 
