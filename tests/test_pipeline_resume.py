@@ -65,10 +65,10 @@ def test_a_stage_that_raised_resumes_from_its_checkpoint(tiny, tmp_path, mlflow_
         with pytest.raises(StageFailed, match="interrupted at step 15"):
             run_stage(spec, {"scene": scene}, tmp_path, tracking)
     state = torch.load(tmp_path / "stages" / "pretrain" / spec.key[:16] / "checkpoint.pt", weights_only=False)
-    assert state["step"] == 10  # the last periodic checkpoint before the failure
+    assert state["step"] == 14  # the last periodic checkpoint before the failure (every 10 steps and every 10% of 20)
 
     out = run_stage(spec, {"scene": scene}, tmp_path, tracking)
-    assert out["training"]["start_step"] == 10 and out["training"]["steps_run"] == 10 and out["training"]["final_step"] == 20
+    assert out["training"]["start_step"] == 14 and out["training"]["steps_run"] == 6 and out["training"]["final_step"] == 20
     first, second = _runs(tracking, "pretrain/expert0")
     assert first.info.status == "FAILED" and first.data.tags["failure_reason"] == "RuntimeError: interrupted at step 15"
     assert second.info.status == "FINISHED" and second.data.tags["moenerf.resumed"] == "true"
