@@ -20,53 +20,17 @@ import torch
 from tqdm.auto import tqdm
 
 from moenerf.cameras import ray_aabb_intersect
+from moenerf.config import TrainConfig  # noqa: F401  (defined in the torch-free moenerf.config; importable from here)
 from moenerf.data.scene import Scene
 from moenerf.fields.base import Field
 from moenerf.fields.checkpoint import CheckpointError, field_from_payload_record, field_record, read_payload
 from moenerf.guards import NonFiniteError, check_finite_field, gradient_problem, step_problem
+from moenerf.losses import photometric_loss
+from moenerf.metrics.image import psnr_from_mse
 from moenerf.occupancy import OccupancyGrid
 from moenerf.render import RenderSettings, render_rays, step_from_voxels
 
 CHECKPOINT_NAME = "checkpoint.pt"
-
-
-@dataclass
-class TrainConfig:
-    """steps: optimisation steps; batch_rays: rays per step; lr_decay: the factor every group's
-    learning rate is multiplied by over the whole run (exponential); step_ratio: sample step in
-    voxels of the field's finest grid; skip_threshold: see RenderSettings; occupancy_every /
-    occupancy_start: refresh period / first refresh of the empty-space grid (0 disables);
-    checkpoint_every: period of resumable checkpoints in steps (0: none by step count);
-    checkpoint_seconds: also one whenever this much training time passed since the last (0: off);
-    checkpoint_fraction: also one every this fraction of ``steps`` (0: off) -- with the defaults
-    a run killed at any point past its first tenth or first minute leaves a checkpoint to resume;
-    max_seconds: stop early after this much training time (0: no limit); nonfinite: what a
-    non-finite loss or gradient does, "stop" (raise :class:`~moenerf.guards.NonFiniteError`
-    naming the step, the loss terms and the tensor) or "skip" (drop that step's update, count
-    it in ``TrainResult.skipped_steps``, go on); opacity_entropy_weight: weight of the
-    binary entropy of each ray's opacity (DVGO's ``weight_entropy_last``), which drives the
-    density of empty space towards zero so the occupancy grid can skip it."""
-
-    steps: int = 2000
-    batch_rays: int = 1024
-    lr_decay: float = 0.1
-    step_ratio: float = 0.5
-    skip_threshold: float = 1e-4
-    occupancy_resolution: int = 64
-    occupancy_every: int = 200
-    occupancy_start: int = 200
-    jitter: bool = True
-    carve: bool = True
-    carve_threshold: float = 0.02
-    opacity_entropy_weight: float = 1e-3
-    checkpoint_every: int = 1000
-    checkpoint_seconds: float = 60.0
-    checkpoint_fraction: float = 0.1
-    nonfinite: str = "stop"
-    log_every: int = 50
-    seed: int = 0
-    progress: bool = True
-    max_seconds: float = 0.0
 
 
 @dataclass
@@ -231,7 +195,7 @@ def train_field(
             idx = torch.randint(0, origins.shape[0], (cfg.batch_rays,), generator=generator).to(device)
             jitter = torch.rand(cfg.batch_rays, generator=generator).to(device) if cfg.jitter else None
             out = render_rays(field, origins[idx], dirs[idx], settings, occupancy, jitter)
-            mse = torch.mean((out.rgb - target[idx]) ** 2)
+            mse = photometric_loss(out.rgb, target[idx])
             losses, stats = field.collect_reports()
             losses.update(field.regularization())
             if cfg.opacity_entropy_weight > 0:
@@ -257,7 +221,7 @@ def train_field(
 
             if step % cfg.log_every == 0 or step == cfg.steps:
                 now = time.perf_counter()
-                psnr = -10.0 * math.log10(max(float(mse.detach()), 1e-10))
+                psnr = psnr_from_mse(float(mse.detach()))
                 record = {
                     "step": step,
                     "loss": float(loss.detach()),
