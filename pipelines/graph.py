@@ -108,7 +108,7 @@ def _sha(obj: Any) -> str:
 # training settings that change how a stage reports, not what it computes: a stage run with
 # another checkpoint or logging interval is the same stage (checked: a dense expert trained with
 # checkpoints every 50 or every 1000 steps ends bit-identical)
-KEY_NEUTRAL_TRAIN = ("checkpoint_every", "log_every", "progress")
+KEY_NEUTRAL_TRAIN = ("checkpoint_every", "checkpoint_seconds", "checkpoint_fraction", "log_every", "progress")
 
 
 def _key_config(config: dict[str, Any]) -> dict[str, Any]:

@@ -108,7 +108,7 @@ def test_moe_with_a_torn_expert_checkpoint_is_one_line(tmp_path, capsys):
     data = (torn / "field.pt").read_bytes()
     (torn / "field.pt").write_bytes(data[:100])
     assert load_checkpoint(good / "field.pt")[0].family == "dense"
-    code = main(["fit", str(FIXTURE), "--moe", f"{good},{torn}", "--out", str(tmp_path / "moe")] + TINY)
+    code = main(["fit", str(FIXTURE), "--moe", f"{good},{torn}", "--out", str(tmp_path / "moe")] + TINY[:4] + TINY[8:])
     assert code == 2 and str(torn / "field.pt") in one_line_error(capsys)
 
 
