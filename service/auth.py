@@ -20,7 +20,8 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
-from fastapi import HTTPException, Request, status
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 log = logging.getLogger(__name__)
 
@@ -105,8 +106,13 @@ def bearer_token(request: Request) -> str | None:
     return value.strip()
 
 
-def require_principal(request: Request) -> Principal:
-    """FastAPI dependency: the caller, or 401."""
+BEARER = HTTPBearer(auto_error=False, scheme_name="bearer",
+                    description="a token of MOENERF_API_TOKENS (embedded mode: the file .moenerf-service/api-token)")
+
+
+def require_principal(request: Request, _declared: HTTPAuthorizationCredentials | None = Depends(BEARER)) -> Principal:
+    """FastAPI dependency: the caller, or 401.  (``_declared`` puts the bearer scheme in the
+    OpenAPI document, so /docs's Authorize button works; the header is parsed here.)"""
     registry: TokenRegistry = request.app.state.tokens
     token = bearer_token(request)
     principal = registry.authenticate(token) if token else None

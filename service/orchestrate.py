@@ -33,6 +33,7 @@ RUN_STAGE = "moenerf.run_stage"
 BARRIER = "moenerf.barrier"
 FINALIZE = "moenerf.finalize"
 ON_ERROR = "moenerf.on_job_error"
+CLOSE = "moenerf.close_job"
 
 
 def waves(stages: Sequence[tuple[str, Sequence[str]]]) -> list[list[str]]:
@@ -89,6 +90,8 @@ class Dispatcher(Protocol):
 
     def revoke(self, task_ids: Sequence[str]) -> None: ...
 
+    def close(self, job_id: str) -> None: ...
+
 
 class CeleryDispatcher:
     """Publishes a job's canvas to the broker."""
@@ -104,13 +107,23 @@ class CeleryDispatcher:
     def revoke(self, task_ids: Sequence[str]) -> None:
         # Best effort: drops queued messages on live workers.  A running stage stops through
         # its own heartbeat, which sees the job cancelled (works on every broker; the
-        # embedded SQLite one has no broadcast channel for revokes).
+        # broker).
         if not task_ids:
             return
         try:
             self.app.control.revoke(list(task_ids))
         except Exception as exc:  # noqa: BLE001 - the broker may not support broadcast
             log.info("revoke not delivered (%s); running stages stop through their heartbeat", type(exc).__name__)
+
+    def close(self, job_id: str) -> None:
+        """Have a worker end the MLflow runs of a job that ended without a stage running
+        (a job cancelled while queued, or between stages)."""
+        from service.settings import CONTROL_QUEUE
+
+        try:
+            self.app.send_task(CLOSE, args=(job_id,), queue=CONTROL_QUEUE)
+        except Exception as exc:  # noqa: BLE001 - the job row is right; its runs stay open
+            log.warning("could not ask a worker to end the MLflow runs of job %s (%s)", job_id, type(exc).__name__)
 
 
 class DispatchLoop:
@@ -130,6 +143,7 @@ class DispatchLoop:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.passes = 0  # completed sweeps (tests wait on it instead of sleeping)
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="moenerf-dispatch", daemon=True)
@@ -151,6 +165,7 @@ class DispatchLoop:
                 self.run_once()
             except Exception:  # noqa: BLE001 - keep the loop alive through DB/broker outages
                 log.exception("dispatch sweep failed; retrying in %.0f s", self.poll_seconds)
+            self.passes += 1
             self._wake.wait(self.poll_seconds)
 
     def run_once(self) -> int:

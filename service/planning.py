@@ -28,8 +28,12 @@ from concurrent.futures import Future
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from service.jobs import NewJob, NewStage
+from service.store import NewJob, NewStage
+from service.errors import RequestInvalid
+from service.limits import check_body, check_config, check_override_values, sweep_size
 from service.settings import Settings
+
+__all__ = ["Planner", "RequestInvalid", "check_body", "fingerprint"]
 
 SERVER_KEYS = ("workdir", "cache", "hydra", "tracking.uri", "tracking.artifact_location", "tracking.enabled",
                "scene.path", "eval.lpips_weights")
@@ -39,12 +43,6 @@ _BARE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
 _DATASET_PART = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 MAX_OVERRIDES = 200
 MAX_OVERRIDE_LEN = 500
-
-
-class RequestInvalid(ValueError):
-    def __init__(self, field: str, reason: str, loc: tuple[str | int, ...] = ()):
-        self.field, self.reason, self.loc = field, reason, loc
-        super().__init__(f"{field}: {reason}")
 
 
 # ---- structured JSON -> overrides ---------------------------------------------------------------
@@ -171,6 +169,17 @@ def reject_sweep_syntax(overrides: list[str]) -> None:
             raise RequestInvalid(item.get_key_element(), "is a sweep (several values); submit it to /sweeps")
 
 
+def normalise(overrides: list[str]) -> list[str]:
+    """One spelling per config: the last override of each key wins (as in Hydra), and keys are
+    sorted (Hydra applies config-group choices before values, whatever their order)."""
+    last: dict[str, str] = {}
+    for text in overrides:
+        key = text.partition("=")[0].strip()
+        last.pop(key, None)
+        last[key] = text.strip()
+    return [last[key] for key in sorted(last)]
+
+
 def fingerprint(kind: str, body: dict[str, Any]) -> str:
     blob = json.dumps({"kind": kind, "body": body}, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
@@ -201,6 +210,7 @@ class Planner:
         concurrent requests for one config wait for a single composition."""
         from pipelines.config import ConfigValidationError, compose_config
 
+        overrides = normalise(overrides)
         key = (tuple(overrides), self._conf_fingerprint())
         with self._cache_lock:
             hit = self._cache.get(key)
@@ -220,6 +230,10 @@ class Planner:
             cfg: dict[str, Any] | RequestInvalid = compose_config(overrides, config_dir=self.settings.conf_dir)
         except ConfigValidationError as exc:
             cfg = RequestInvalid(exc.field, exc.reason)
+        except (ArithmeticError, RecursionError, MemoryError, ValueError, TypeError) as exc:
+            # composition or validation choked on a value no check above anticipated: the
+            # request cannot run, which is the caller's 422, not the server's 500
+            cfg = RequestInvalid("overrides", f"cannot be composed: {type(exc).__name__}: {str(exc)[:200]}")
         except BaseException as exc:
             with self._cache_lock:
                 del self._inflight[key]
@@ -259,7 +273,15 @@ class Planner:
         return out
 
     def request_overrides(self, body: dict[str, Any]) -> list[str]:
-        """The user's overrides (list + structured config + dataset), checked, in order."""
+        """The user's overrides (list + structured config + dataset), checked, in order; a
+        dataset becomes ``scene=folder scene.path=<its folder>``."""
+        return self._overrides(body)[1]
+
+    def display_overrides(self, body: dict[str, Any]) -> list[str]:
+        """The same, with datasets by name (what job records show: no server path)."""
+        return self._overrides(body)[0]
+
+    def _overrides(self, body: dict[str, Any]) -> tuple[list[str], list[str]]:
         raw = list(body.get("overrides") or [])
         if len(raw) > MAX_OVERRIDES:
             raise RequestInvalid("overrides", f"more than {MAX_OVERRIDES} overrides")
@@ -267,8 +289,9 @@ class Planner:
         if config:
             raw += config_to_overrides(config)
         out: list[str] = []
+        shown: list[str] = []
         scene_names = {s["option"] for s in self.builtin_scenes()} | {"folder"}
-        for index, text in enumerate(raw):
+        for text in raw:
             key, value = check_override(text)
             bare = _unquote(value)
             if key == "scene" and bare not in scene_names:
@@ -276,12 +299,15 @@ class Planner:
                 if self._is_dataset_name(bare):
                     path = resolve_dataset(self.settings.datasets_root, bare, "scene")
                     out += ["scene=folder", f"scene.path={render_value(str(path), 'scene')}"]
+                    shown.append(f"scene={bare}")
                     continue
             out.append(text.strip())
+            shown.append(text.strip())
         if body.get("dataset"):
             path = resolve_dataset(self.settings.datasets_root, body["dataset"])
             out += ["scene=folder", f"scene.path={render_value(str(path), 'dataset')}"]
-        return out
+            shown.append(f"dataset={body['dataset']}")
+        return shown, out
 
     def _is_dataset_name(self, name: str) -> bool:
         try:
@@ -295,28 +321,36 @@ class Planner:
     def server_overrides(self) -> list[str]:
         return [f"workdir={render_value(str(self.settings.work_root), 'workdir')}", "cache=true"]
 
-    def plan(self, user_overrides: list[str], request: dict[str, Any], name: str | None) -> NewJob:
+    def plan(self, user_overrides: list[str], request: dict[str, Any], name: str | None,
+             shown: list[str] | None = None) -> NewJob:
+        """``user_overrides`` composed with the server's; the job record keeps ``shown``."""
         from pipelines.graph import build_plan
 
+        check_override_values(user_overrides)
         overrides = user_overrides + self.server_overrides()
         cfg = self._compose(overrides)
+        check_config(cfg, self.settings.conf_dir)
         if name:
             cfg["name"] = name
         plan = build_plan(cfg)
         stages = [NewStage(name=s.name, kind=s.kind, key=s.key, deps=list(s.deps), spec=s.to_dict()) for s in plan.stages]
-        return NewJob(request=request, overrides=user_overrides, config=cfg, stages=stages,
-                      name=name or plan.meta.get("name"))
+        return NewJob(request=request, overrides=list(user_overrides if shown is None else shown), config=cfg, stages=stages,
+                      name=name or plan.meta.get("name"), plan_meta=dict(plan.meta))
 
     def plan_job(self, body: dict[str, Any]) -> NewJob:
-        overrides = self.request_overrides(body)
+        check_body(body)
+        shown, overrides = self._overrides(body)
         reject_sweep_syntax(overrides)
-        return self.plan(overrides, body, body.get("name"))
+        return self.plan(overrides, body, body.get("name"), shown)
 
     def plan_sweep(self, body: dict[str, Any]) -> list[NewJob]:
         """One job per point of the grid (and of any Hydra sweep syntax in ``overrides``)."""
         from pipelines.config import ConfigValidationError, expand_sweep
 
+        check_body(body)
         grid = body.get("grid") or {}
+        # the size first, from the axes' lengths: nothing is expanded before it is known to fit
+        sweep_size(list(body.get("overrides") or []), grid, self.settings.max_sweep_jobs)
         axes: list[list[str]] = []
         for key, values in grid.items():
             check_override(f"{key}=0")  # the key must be one a request may set
@@ -339,5 +373,6 @@ class Planner:
                 job_body.pop("grid", None)
                 label = ",".join(o for o in combo) or None
                 name = f"{body['name']}[{label}]" if body.get("name") and label else body.get("name")
-                jobs.append(self.plan(self.request_overrides(job_body), job_body, name))
+                shown, overrides = self._overrides(job_body)
+                jobs.append(self.plan(overrides, job_body, name, shown))
         return jobs

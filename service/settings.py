@@ -5,11 +5,11 @@ case (``database_url`` -> ``MOENERF_DATABASE_URL``).  ``docs/service.md`` lists 
 checks that the list, ``docker-compose.yml`` and this class agree.
 
 Left unset, everything lands in one local state folder (``MOENERF_STATE_DIR``, default
-``.moenerf-service`` in the current directory): the job database, a SQLite Celery broker and
-result store, the SQLite MLflow store and the stage working folder.  That is the embedded
-mode: ``uvicorn service.app:app`` on a laptop with no server, the API starting its own
-worker process.  The compose stack points the same variables at PostgreSQL, Redis and an
-MLflow server.
+``.moenerf-service`` in the current directory): the SQLite job database, the SQLite MLflow
+store and the stage working folder.  That is the embedded mode: ``uvicorn service.app:app``
+on a laptop with no server, the API running the stage graph itself, one spawned process
+per stage (``service.executor``).  The compose stack points the same variables at
+PostgreSQL, Redis and an MLflow server.
 """
 
 from __future__ import annotations
@@ -37,8 +37,8 @@ class Settings(BaseSettings):
     # --- where state lives -------------------------------------------------------------
     state_dir: Path = Field(Path(".moenerf-service"), description="local state folder (embedded defaults)")
     database_url: str | None = Field(None, description="job records (SQLAlchemy URL); default SQLite in state_dir")
-    broker_url: str | None = Field(None, description="Celery broker; default sqla+sqlite in state_dir")
-    result_backend: str | None = Field(None, description="Celery results (chords need one); default db+sqlite")
+    broker_url: str | None = Field(None, description="Celery broker (stack mode); unset: the embedded executor")
+    result_backend: str | None = Field(None, description="Celery results (chords need one), with broker_url")
     workdir: Path | None = Field(None, description="stage working folder and cache, shared by all workers")
     data_root: Path | None = Field(None, description="folder whose sub-folders are the usable datasets")
     conf_dir: Path = Field(REPO_ROOT / "conf", description="Hydra config folder (built-in scenes: conf/scene)")
@@ -53,8 +53,8 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(64 * 1024, ge=1024, description="largest accepted request body")
 
     # --- workers -------------------------------------------------------------------------
-    embedded_worker: bool | None = Field(None, description="API starts a local worker (default: embedded broker)")
-    worker_concurrency: int = Field(1, ge=1)
+    embedded_worker: bool | None = Field(None, description="embedded mode: false = the API starts no stage process")
+    worker_concurrency: int = Field(1, ge=1, le=256, description="stages at once (embedded executor, Celery pool)")
     worker_max_tasks_per_child: int = Field(1, ge=1, description="fresh process per stage frees its memory")
     visibility_timeout: int = Field(172800, ge=1, description="Redis redelivery delay (s); above the longest stage")
     unacked_restore_interval: int = Field(10, ge=1, description="Redis sweep period for unacked messages (s)")
@@ -78,14 +78,6 @@ class Settings(BaseSettings):
         return self.database_url or f"sqlite:///{self.state_dir / 'jobs.sqlite'}"
 
     @property
-    def celery_broker_url(self) -> str:
-        return self.broker_url or f"sqla+sqlite:///{self.state_dir / 'celery-broker.sqlite'}"
-
-    @property
-    def celery_result_backend(self) -> str:
-        return self.result_backend or f"db+sqlite:///{self.state_dir / 'celery-results.sqlite'}"
-
-    @property
     def work_root(self) -> Path:
         return self.workdir or self.state_dir / "work"
 
@@ -106,13 +98,14 @@ class Settings(BaseSettings):
         return None  # a SQLite store has no UI until someone runs `mlflow ui` on it
 
     @property
-    def broker_is_embedded(self) -> bool:
-        """True for brokers that keep no unacked message for redelivery (SQLite/filesystem)."""
-        return self.celery_broker_url.startswith(("sqla+", "sqlalchemy+", "filesystem:"))
+    def is_embedded(self) -> bool:
+        """No broker configured: the API runs the stage graph itself (service.executor)."""
+        return not self.broker_url
 
     @property
     def runs_embedded_worker(self) -> bool:
-        return self.broker_is_embedded if self.embedded_worker is None else self.embedded_worker
+        """The API starts stage processes (embedded mode, unless MOENERF_EMBEDDED_WORKER=false)."""
+        return self.is_embedded and self.embedded_worker is not False
 
     def prepare_dirs(self) -> None:
         for path in (self.state_dir, self.work_root, self.datasets_root):

@@ -26,7 +26,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from service.jobs import NewJob, NewStage
+from service.store import NewJob, NewStage
 from service.planning import Planner, RequestInvalid
 
 EXECUTIONS_LOG = "fake-executions.jsonl"
@@ -70,7 +70,8 @@ class FakePlanner(Planner):
     def builtin_scenes(self) -> list[dict[str, Any]]:
         return [{"option": "diffuse", "name": "diffuse", "description": "fake"}]
 
-    def plan(self, user_overrides: list[str], request: dict[str, Any], name: str | None) -> NewJob:
+    def plan(self, user_overrides: list[str], request: dict[str, Any], name: str | None,
+             shown: list[str] | None = None) -> NewJob:
         options: dict[str, Any] = {}
         for text in user_overrides:
             key, _, value = text.partition("=")
@@ -82,8 +83,10 @@ class FakePlanner(Planner):
             elif key == "scene" and value not in ("diffuse", "folder"):
                 raise RequestInvalid("scene", f"unknown scene {value!r}; known: diffuse, folder")
         stages = fake_plan(options)
-        return NewJob(request=request, overrides=user_overrides, config={"fake": options, "name": name},
-                      stages=stages, name=name)
+        meta = {"name": name or "fake", "scene": "diffuse", "family": "fake", "num_experts": int(options.get("experts", 2)),
+                "lambda_aux": 0.0, "top_k": [1], "code_version": "fake"}
+        return NewJob(request=request, overrides=list(shown or user_overrides), config={"fake": options, "name": name},
+                      stages=stages, name=name, plan_meta=meta)
 
 
 def _executions(workdir: Path) -> Path:

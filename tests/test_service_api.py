@@ -26,9 +26,12 @@ class RecordingDispatcher:
     def __init__(self) -> None:
         self.dispatched: list[tuple[str, int, list]] = []
         self.revoked: list[str] = []
+        self.closed: list[str] = []
+        self.attempts = 0
         self.fail = False
 
     def dispatch(self, job_id, round_, stages):
+        self.attempts += 1
         if self.fail:
             raise ConnectionError("broker down")
         self.dispatched.append((job_id, round_, stages))
@@ -36,6 +39,9 @@ class RecordingDispatcher:
 
     def revoke(self, task_ids):
         self.revoked.extend(task_ids)
+
+    def close(self, job_id):
+        self.closed.append(job_id)
 
 
 def auth(token: str) -> dict[str, str]:
@@ -132,8 +138,10 @@ def test_submit_returns_202_with_location_and_is_dispatched_once(client, dispatc
     assert ("finetune/top1", ["scene", "pretrain/expert0", "pretrain/expert1"]) in [(n, list(d)) for n, d in stages]
     got = client.get(job["links"]["self"], headers=auth(ALICE)).json()
     assert got["id"] == job["id"]
-    time.sleep(0.5)  # the dispatch loop must not publish the job a second time
-    assert len(dispatcher.dispatched) == 1
+    loop = client.app.state.dispatch_loop
+    passes = loop.passes
+    assert wait_for(lambda: loop.passes >= passes + 2)  # two more sweeps of the outbox ran...
+    assert len(dispatcher.dispatched) == 1  # ...and did not publish the job a second time
 
 
 def test_idempotency_key_returns_the_same_job(client, dispatcher):
@@ -286,7 +294,8 @@ def test_datasets_are_names_under_the_data_root(client, settings, tmp_path):
         assert r.json()["detail"][0]["field"] == "dataset" and reason in r.json()["detail"][0]["msg"], name
     ok = submit(client, body={"dataset": "lego"})
     assert ok.status_code == 202
-    assert ok.json()["overrides"][-2:] == ["scene=folder", f"scene.path='{settings.datasets_root.resolve() / 'lego'}'"]
+    # the record names the dataset, never the server's path (the stage plan has the folder)
+    assert ok.json()["overrides"][-1:] == ["dataset=lego"] and str(settings.datasets_root) not in ok.text
     # scene=NAME works for a dataset too; an escaping symlink is refused the same way
     assert submit(client, body={"overrides": ["scene=lego"]}).status_code == 202
     assert submit(client, body={"overrides": ["scene=escape"]}).json()["detail"][0]["field"] == "scene"
@@ -318,7 +327,7 @@ def test_no_token_in_the_database_or_job_records(client, settings):
 def test_a_job_survives_a_broker_outage_at_submit_time(client, dispatcher):
     dispatcher.fail = True
     job = submit(client).json()
-    time.sleep(0.5)
+    assert wait_for(lambda: dispatcher.attempts >= 2)  # the loop tried, failed, and tried again
     assert dispatcher.dispatched == []
     assert client.get(f"/jobs/{job['id']}", headers=auth(ALICE)).json()["state"] == "queued"
     dispatcher.fail = False
@@ -327,7 +336,7 @@ def test_a_job_survives_a_broker_outage_at_submit_time(client, dispatcher):
 
 
 def test_a_job_committed_by_a_crashed_api_is_published_by_the_next(settings, dispatcher):
-    from service.jobs import JobStore
+    from service.store import JobStore
 
     settings.prepare_dirs()
     store = JobStore(settings.db_url)

@@ -202,6 +202,6 @@ def test_settings_read_the_documented_names(monkeypatch):
     monkeypatch.setenv("MOENERF_VISIBILITY_TIMEOUT", "123")
     monkeypatch.setenv("MOENERF_BROKER_URL", "redis://example:6379/0")
     s = Settings()
-    assert s.visibility_timeout == 123 and s.celery_broker_url == "redis://example:6379/0"
-    assert not s.broker_is_embedded and not s.runs_embedded_worker
+    assert s.visibility_timeout == 123 and s.broker_url == "redis://example:6379/0"
+    assert not s.is_embedded and not s.runs_embedded_worker
     assert set(s.to_env()) <= set(env_names())

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 SCRIPT = r"""
 import sys
-import service.app, service.worker, service.tracking
+import service.app, service.worker, service.mlflow_runs, service.executor, service.stage_process
 from service.app import create_app
 from service.planning import Planner
 from service.settings import Settings

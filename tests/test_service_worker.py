@@ -15,7 +15,7 @@ import pytest
 
 from service import worker as worker_mod
 from service.auth import token_hash
-from service.jobs import JobStore
+from service.store import JobStore
 from service.orchestrate import CeleryDispatcher, build_canvas, waves
 from service.settings import Settings
 from service.testing import FakePlanner, fake_run_stage

@@ -140,11 +140,21 @@ class HealthOut(BaseModel):
 
 
 class ErrorItem(BaseModel):
+    model_config = ConfigDict(extra="allow")  # FastAPI's own body errors add "input", "ctx"
+
     loc: list[str | int]
     msg: str
     type: str
-    field: str | None = None
+    field: str | None = Field(None, description="the config key (or request field) at fault")
 
 
 class ErrorOut(BaseModel):
-    detail: list[ErrorItem] | str
+    """401, 404, 409, 413: one message."""
+
+    detail: str
+
+
+class ValidationErrorOut(BaseModel):
+    """422: what is wrong, field by field."""
+
+    detail: list[ErrorItem]

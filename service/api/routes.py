@@ -1,0 +1,233 @@
+"""Routes: jobs, sweeps, scenes.  Every route here needs a bearer token (see service.auth).
+
+Routes are plain ``def``: FastAPI runs them in its thread pool, so composing a config
+(Hydra, CPU-bound) never blocks the event loop.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
+
+from service.api.schemas import (
+    ErrorOut,
+    JobList,
+    JobOut,
+    JobRequest,
+    JobStateName,
+    LogOut,
+    SceneList,
+    SceneOut,
+    SweepOut,
+    SweepRequest,
+    ValidationErrorOut,
+)
+from service.api.views import job_out, job_summary, sweep_out
+from service.auth import Principal, require_principal
+from service.limits import check_body
+from service.planning import RequestInvalid, fingerprint
+from service.store import Conflict, IdempotencyConflict, Job, NotFound
+
+router = APIRouter(dependencies=[Depends(require_principal)])
+Caller = Annotated[Principal, Depends(require_principal)]
+_IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,255}$")
+
+
+def _error(description: str, example: Any, model: type = ErrorOut) -> dict[str, Any]:
+    return {"model": model, "description": description,
+            "content": {"application/json": {"example": {"detail": example}}}}
+
+
+E401 = {401: _error("missing or invalid bearer token", "missing or invalid bearer token")}
+E404_JOB = {404: _error("no such job for this token", "no such job")}
+E404_SWEEP = {404: _error("no such sweep for this token", "no such sweep")}
+E409 = {409: _error("it has already ended", "job is already succeeded")}
+E413 = {413: _error("request body too large", "request body larger than 65536 bytes")}
+E422 = {422: _error("invalid request: the field and the reason, before anything is queued",
+                    [{"loc": ["body", "moe.num_experts"], "msg": "must be at most 64", "type": "config_error",
+                      "field": "moe.num_experts"}], ValidationErrorOut)}
+E422_QUERY = {422: _error("invalid query parameter", [{"loc": ["query", "limit"], "msg": "Input should be less than or "
+                          "equal to 200", "type": "less_than_equal"}], ValidationErrorOut)}
+
+
+def _invalid(exc: RequestInvalid, where: str = "body") -> HTTPException:
+    item = {"loc": [where, *exc.loc] if exc.loc else [where, exc.field], "msg": exc.reason,
+            "type": "config_error", "field": exc.field}
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=[item])
+
+
+def _idempotency_key(value: str | None) -> str | None:
+    if value is None:
+        return None
+    if not _IDEMPOTENCY_KEY.match(value):
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=[{
+            "loc": ["header", "Idempotency-Key"], "msg": "must be 1-255 visible ASCII characters",
+            "type": "value_error", "field": "Idempotency-Key"}])
+    return value
+
+
+def _submit(request: Request, response: Response, caller: Principal, kind: str, data: dict[str, Any],
+            key: str | None, plan) -> Any:
+    """Shared by jobs and sweeps: replay an idempotent retry, else plan (422 on a bad
+    request) and store atomically; the runner is told about new work."""
+    ctx = request.app.state
+    try:
+        check_body(data)  # depth and strings first: everything after may recurse or store them
+    except RequestInvalid as exc:
+        raise _invalid(exc) from None
+    fp = fingerprint(kind, data)
+    try:
+        replay = ctx.store.replay(caller.owner_hash, key, fp) if key else None
+        if replay is None:
+            try:
+                jobs = plan(data)
+            except RequestInvalid as exc:
+                raise _invalid(exc) from None
+            replay = ctx.store.submit(owner_hash=caller.owner_hash, owner_name=caller.name, jobs=jobs,
+                                      idempotency_key=key, fingerprint=fp,
+                                      sweep_request=data if kind == "sweep" else None)
+    except IdempotencyConflict:
+        raise _invalid(RequestInvalid("Idempotency-Key", "was used before with a different request"), "header") from None
+    if replay.created:
+        ctx.runner.submitted()
+    else:
+        response.headers["Idempotent-Replayed"] = "true"
+    return replay
+
+
+# ---- jobs -----------------------------------------------------------------------------------------
+
+
+@router.post("/jobs", status_code=status.HTTP_202_ACCEPTED, response_model=JobOut, responses={**E401, **E413, **E422},
+             summary="Submit a pipeline job")
+def submit_job(
+    body: JobRequest,
+    request: Request,
+    response: Response,
+    caller: Caller,
+    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=255)] = None,
+) -> JobOut:
+    """Validates the request by composing its Hydra config, stores the job and queues it.
+
+    Answers ``202 Accepted`` with ``Location: /jobs/{id}``.  With an ``Idempotency-Key``
+    header, a retry returns the job the first request created (same key, same body), and a
+    different body under a used key is a 422."""
+    key = _idempotency_key(idempotency_key)
+    planner = request.app.state.planner
+    replay = _submit(request, response, caller, "job", body.model_dump(exclude_none=True), key,
+                     lambda data: [planner.plan_job(data)])
+    job = request.app.state.store.get_job(replay.job_ids[0], caller.owner_hash)
+    response.headers["Location"] = f"/jobs/{job.id}"
+    return job_out(request, job)
+
+
+@router.get("/jobs", response_model=JobList, responses={**E401, **E422_QUERY}, summary="List your jobs")
+def list_jobs(
+    request: Request,
+    caller: Caller,
+    state: JobStateName | None = None,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+) -> JobList:
+    rows, total = request.app.state.store.list_jobs(caller.owner_hash, state, limit, offset)
+    return JobList(items=[job_summary(j) for j in rows], total=total, limit=limit, offset=offset)
+
+
+def _get_job(request: Request, caller: Principal, job_id: str) -> Job:
+    try:
+        return request.app.state.store.get_job(job_id, caller.owner_hash)
+    except NotFound:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail="no such job") from None
+
+
+@router.get("/jobs/{job_id}", response_model=JobOut, responses={**E401, **E404_JOB}, summary="Get one job")
+def get_job(job_id: str, request: Request, caller: Caller) -> JobOut:
+    """State, stage-by-stage progress and timings, MLflow run ids and links, and the results
+    table once the job succeeded."""
+    return job_out(request, _get_job(request, caller, job_id))
+
+
+@router.post("/jobs/{job_id}/cancel", response_model=JobOut, responses={**E401, **E404_JOB, **E409},
+             summary="Cancel a queued or running job")
+def cancel_job(job_id: str, request: Request, caller: Caller) -> JobOut:
+    """The job and its open stages end ``cancelled`` now; a running stage is interrupted
+    within a few seconds and every MLflow run of the job ends KILLED."""
+    ctx = request.app.state
+    try:
+        task_ids = ctx.store.cancel(job_id, caller.owner_hash, f"cancelled by {caller.name}")
+    except NotFound:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail="no such job") from None
+    except Conflict as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=str(exc)) from None
+    ctx.runner.cancelled(job_id, task_ids)
+    return job_out(request, _get_job(request, caller, job_id))
+
+
+@router.get("/jobs/{job_id}/log", response_model=LogOut, responses={**E401, **E404_JOB, **E422_QUERY},
+            summary="The last lines of a job's log")
+def job_log(job_id: str, request: Request, caller: Caller,
+            lines: Annotated[int, Query(ge=1, le=2000)] = 100) -> LogOut:
+    job = _get_job(request, caller, job_id)
+    rows = request.app.state.store.tail_logs(job.id, lines)
+    return LogOut(job_id=job.id, lines=[f"[{r.stage}] {r.line}" if r.stage else r.line for r in rows])
+
+
+# ---- sweeps ---------------------------------------------------------------------------------------
+
+
+@router.post("/sweeps", status_code=status.HTTP_202_ACCEPTED, response_model=SweepOut,
+             responses={**E401, **E413, **E422}, summary="Submit a sweep (a grid of jobs)")
+def submit_sweep(
+    body: SweepRequest,
+    request: Request,
+    response: Response,
+    caller: Caller,
+    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=255)] = None,
+) -> SweepOut:
+    """Its size is checked first (at most ``MOENERF_MAX_SWEEP_JOBS`` points), then every point
+    is validated before anything is stored: one bad point rejects the sweep."""
+    key = _idempotency_key(idempotency_key)
+    replay = _submit(request, response, caller, "sweep", body.model_dump(exclude_none=True), key,
+                     request.app.state.planner.plan_sweep)
+    response.headers["Location"] = f"/sweeps/{replay.sweep_id}"
+    return sweep_out(request.app.state.store.get_sweep(replay.sweep_id, caller.owner_hash))
+
+
+@router.get("/sweeps/{sweep_id}", response_model=SweepOut, responses={**E401, **E404_SWEEP},
+            summary="Get a sweep and its jobs")
+def get_sweep(sweep_id: str, request: Request, caller: Caller) -> SweepOut:
+    try:
+        return sweep_out(request.app.state.store.get_sweep(sweep_id, caller.owner_hash))
+    except NotFound:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail="no such sweep") from None
+
+
+@router.post("/sweeps/{sweep_id}/cancel", response_model=SweepOut,
+             responses={**E401, **E404_SWEEP, 409: _error("every job of the sweep has ended",
+                                                          "every job of the sweep has already ended")},
+             summary="Cancel every queued or running job of a sweep")
+def cancel_sweep(sweep_id: str, request: Request, caller: Caller) -> SweepOut:
+    ctx = request.app.state
+    try:
+        job_ids, task_ids = ctx.store.cancel_sweep(sweep_id, caller.owner_hash, f"sweep cancelled by {caller.name}")
+    except NotFound:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail="no such sweep") from None
+    except Conflict as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=str(exc)) from None
+    for index, job_id in enumerate(job_ids):
+        ctx.runner.cancelled(job_id, task_ids if index == 0 else [])
+    return sweep_out(ctx.store.get_sweep(sweep_id, caller.owner_hash))
+
+
+# ---- scenes ---------------------------------------------------------------------------------------
+
+
+@router.get("/scenes", response_model=SceneList, responses=E401, summary="Scenes this server can use")
+def list_scenes(request: Request) -> SceneList:
+    ctx = request.app.state
+    items = [SceneOut(name=s["option"], kind="simulated", description=s.get("description"), use=f"scene={s['option']}")
+             for s in ctx.planner.builtin_scenes()]
+    items += [SceneOut(name=d["name"], kind="dataset", use=f"dataset={d['name']}") for d in ctx.planner.datasets()]
+    return SceneList(items=items, data_root_configured=ctx.settings.data_root is not None)

@@ -1,0 +1,227 @@
+"""The embedded mode's executor: the stage graph run from the job database, one process per stage.
+
+Why not Celery here: with a SQLite broker and result store, Celery joins chords by polling
+(``chord_unlock`` every second, each a task and a fork), writers of three SQLite files
+contend until a retry gives up with ``database is locked``, and a prefork pool forks a
+process that may hold SQLite's mutex (a child hung at 0 % CPU).  The job database already
+says everything a scheduler needs (which stages succeeded, which are running and under
+whose lease), so this thread in the API process reads it and starts each ready stage as
+``python -m service.stage_process`` (:mod:`subprocess`: fork + exec, a fresh interpreter;
+nothing of the API's state, SQLite connections included, reaches the stage).  Stack mode
+keeps Celery (:mod:`service.worker`), with the same stage execution (:mod:`service.execution`).
+
+Rules of one pass (:meth:`LocalExecutor.tick`, run every ``poll_seconds`` and whenever a
+stage process exits or a job is submitted):
+
+- a job whose every stage succeeded is finalized (results, state) here, in the thread;
+- an ended job whose MLflow runs are still open gets a ``close`` process;
+- a ready stage (inputs succeeded; pending, or running with its process gone) is started,
+  oldest job first, up to ``concurrency`` at once; a stage whose lease is held by a live
+  process (a stage process of an API that died: it finishes on its own) is left alone; a
+  lease of a dead process on this host is broken at once, so the stage resumes from its
+  checkpoint without waiting for the lease to expire;
+- a stage process that exits before it could even start its stage, again and again, fails
+  the job (``stage_max_attempts`` times) instead of looping.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from service.results import collect_results
+from service.settings import Settings
+from service.stage_process import EXIT_WAIT
+from service.store import JobStore
+
+log = logging.getLogger("service.executor")
+
+
+@dataclass
+class Child:
+    proc: subprocess.Popen
+    job_id: str
+    task: str  # a stage name, or "close"
+    key: str | None
+    started: float = field(default_factory=time.monotonic)
+
+
+def process_alive(pid: int) -> bool:
+    """True when ``pid`` is a live stage process on this host (not a zombie, not a reused pid)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        if stat.rsplit(")", 1)[1].split()[0] == "Z":
+            return False
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+        return b"service.stage_process" in cmdline
+    except OSError:
+        return True  # no /proc (not Linux): trust kill(0)
+
+
+def holder_alive(owner: str) -> bool | None:
+    """Whether the lease owner ``host:pid:nonce`` is alive; None when it runs on another host."""
+    host, _, rest = owner.partition(":")
+    if host != socket.gethostname():
+        return None
+    pid = rest.partition(":")[0]
+    return process_alive(int(pid)) if pid.isdigit() else None
+
+
+class LocalExecutor:
+    """Runs queued jobs' stages in spawned processes; one instance per state folder."""
+
+    def __init__(self, settings: Settings, store: JobStore, concurrency: int | None = None,
+                 poll_seconds: float | None = None):
+        self.settings, self.store = settings, store
+        self.concurrency = concurrency or settings.worker_concurrency
+        self.poll_seconds = poll_seconds or min(settings.dispatch_poll_seconds, 2.0)
+        self.children: dict[tuple[str, str], Child] = {}
+        self.early_exits: dict[tuple[str, str], int] = {}
+        self.not_before: dict[tuple[str, str], float] = {}  # lease held elsewhere: back off
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._env = {**os.environ, **settings.to_env(), "PYTHONUNBUFFERED": "1"}
+        self._log_path = settings.state_dir / "worker.log"
+
+    # ---- lifecycle ------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="moenerf-executor", daemon=True)
+        self._thread.start()
+        log.info("embedded executor started: %d stage process(es) at once, log %s", self.concurrency, self._log_path)
+
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    def revoke(self, task_ids: object) -> None:
+        """Cancellation needs nothing here: a running stage's heartbeat sees its job cancelled."""
+        self._wake.set()
+
+    def stop(self, grace: float = 30.0) -> None:
+        """Stop starting stages; SIGTERM the running ones (their MLflow runs end KILLED, their
+        checkpoints stay: the next API resumes them), SIGKILL what is left after ``grace``."""
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(30)
+        for child in list(self.children.values()):
+            with contextlib.suppress(ProcessLookupError):
+                child.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        for child in list(self.children.values()):
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.proc.wait(max(0.1, deadline - time.monotonic()))
+            if child.proc.poll() is None:
+                child.proc.kill()
+                child.proc.wait(10)
+        self.children.clear()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.clear()
+            try:
+                self.tick()
+            except Exception:  # noqa: BLE001 - keep scheduling through DB blips
+                log.exception("executor pass failed; retrying in %.1f s", self.poll_seconds)
+            self._wake.wait(self.poll_seconds)
+
+    # ---- one pass -------------------------------------------------------------------------------
+
+    def tick(self) -> None:
+        self._reap()
+        for job_id, round_ in self.store.finished_unfinalized():
+            state = self.store.finalize(job_id, round_, collect_results(self.store.get_job(job_id)))
+            log.info("job %s %s", job_id, state)
+        if self.settings.tracking_enabled:
+            for job_id in self.store.unclosed_runs():
+                if (job_id, "close") not in self.children and not self._stop.is_set():
+                    self._spawn(job_id, "close", None, ["close", job_id])
+        running_keys = {c.key for c in self.children.values() if c.key}
+        for job_id, name, key, _state, round_ in self.store.ready_stages():
+            if self._stop.is_set() or self._stage_slots() <= 0:
+                break
+            if (job_id, name) in self.children or key in running_keys:
+                continue  # running here, or the same stage of another job (it will be a cache hit)
+            if self.not_before.get((job_id, name), 0.0) > time.monotonic():
+                continue
+            holder = self.store.lock_owner(key)
+            if holder is not None:
+                owner, _expires = holder
+                alive = holder_alive(owner)
+                if alive is False:
+                    self.store.break_lock(key, owner)  # its process died: resume at once
+                    log.info("stage %s of job %s: holder %s is gone, resuming", name, job_id, owner)
+                elif alive:
+                    continue  # a stage process of an earlier API: it finishes and records on its own
+                # another host: start it anyway, the stage process waits for the lease (exit 75)
+            self._spawn(job_id, name, key, ["stage", job_id, name, str(round_)])
+            running_keys.add(key)
+
+    def _stage_slots(self) -> int:
+        return self.concurrency - sum(1 for c in self.children.values() if c.task != "close")
+
+    def _spawn(self, job_id: str, task: str, key: str | None, args: list[str]) -> None:
+        cmd = [sys.executable, "-m", "service.stage_process", *args]
+        with open(self._log_path, "ab") as out:
+            proc = subprocess.Popen(cmd, env=self._env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    start_new_session=True, close_fds=True)
+        child = Child(proc, job_id, task, key)
+        self.children[(job_id, task)] = child
+        threading.Thread(target=self._watch, args=(child,), name="moenerf-stage-watch", daemon=True).start()
+        log.info("job %s: %s started (pid %d)", job_id, task, proc.pid)
+
+    def _watch(self, child: Child) -> None:
+        child.proc.wait()
+        self._wake.set()
+
+    def _reap(self) -> None:
+        for ident, child in list(self.children.items()):
+            rc = child.proc.poll()
+            if rc is None:
+                continue
+            del self.children[ident]
+            if rc == 0 or child.task == "close":
+                if rc != 0:
+                    log.warning("job %s: closing its MLflow runs exited with %d (see %s)", child.job_id, rc, self._log_path)
+                    self.store.mark_closed(child.job_id)  # do not retry forever; the job row is right
+                self.early_exits.pop(ident, None)
+                continue
+            if rc == EXIT_WAIT:  # lease held by a process the executor cannot see: try again later
+                self.not_before[ident] = time.monotonic() + self.settings.lock_retry_seconds
+                continue
+            if rc < 0:
+                # killed (OOM killer, an operator): the stage row is still running; the next pass
+                # breaks the dead holder's lease and resumes it (attempts count each start)
+                log.warning("job %s: stage %s process killed by signal %d; resuming", child.job_id, child.task, -rc)
+                continue
+            self._early_exit(ident, child, rc)
+
+    def _early_exit(self, ident: tuple[str, str], child: Child, rc: int) -> None:
+        job = self.store.get_job(child.job_id)
+        stage = next((st for st in job.stages if st.name == child.task), None)
+        if job.state not in ("queued", "running") or stage is None or stage.state in ("failed", "succeeded"):
+            return  # the stage failed the job itself (exit 2), or the job ended meanwhile
+        count = self.early_exits[ident] = self.early_exits.get(ident, 0) + 1
+        if count >= self.settings.stage_max_attempts:
+            reason = f"the process of stage {child.task} exited with status {rc} {count} times (see worker.log)"
+            self.store.fail_stage(child.job_id, child.task, reason)
+            log.error("job %s: %s", child.job_id, reason)

@@ -1,0 +1,196 @@
+"""What a shared server refuses before it queues anything, beyond what composition checks.
+
+Three passes, each answering :class:`RequestInvalid` (-> 422) naming the field:
+
+- :func:`check_body`, on the raw request (before anything else reads it): nesting depth,
+  strings that cannot be stored (a lone surrogate, NUL and other control characters);
+- :func:`check_config`, on the composed config: every number finite, every size and count
+  within what one worker can run (the caps below), ``expert.kwargs`` keys that the expert
+  family declares (``conf/expert/<family>.yaml``), a safe ``tracking.experiment`` name;
+- :func:`sweep_size`, on a sweep request: the number of jobs computed from the axes'
+  lengths, without expanding anything (a ``range`` axis is measured arithmetically), so a
+  grid of 10^9 points is refused at once.
+
+The caps are generous (a paper-scale job is far inside them); they exist so that a typo
+(``moe.num_experts=1000000``) is a 422 and not a worker that allocates until it dies.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from service.errors import RequestInvalid
+
+MAX_DEPTH = 12  # the config is at most 4 levels deep; lists of lists in a value add a few
+_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
+SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
+
+# (pattern on the dotted key, least, most): the first match applies; counts and sizes only.
+CAPS: list[tuple[re.Pattern[str], int, int]] = [(re.compile(p), lo, hi) for p, lo, hi in [
+    (r"(^|\.)num_experts$", 1, 64),
+    (r"(^|\.)top_k$", 1, 64),
+    (r"(^|\.)(steps|.*_steps)$", 0, 10_000_000),
+    (r"(^|\.).*_every$", 0, 10_000_000),
+    (r"(^|\.).*resolution$", 0, 4096),
+    (r"(^|\.)(batch_rays|.*_rays|chunk|.*_chunk)$", 0, 1 << 22),
+    (r"(^|\.)num_voxels(_init)?$", 0, 1 << 27),  # 512^3
+    (r"(^|\.)log2_table_size$", 0, 24),
+    (r"(^|\.)(levels|.*_layers|layers|.*_freqs|sh_degree)$", 0, 64),
+    (r"(^|\.)(hidden|.*_hidden|.*_components|.*_dim|features_per_level|geo_features|feature_channels)$", 0, 4096),
+    (r"(^|\.)(num_train|num_val|num_test|max_images|views|num_views)$", 0, 10_000),
+    (r"(^|\.)(samples|.*_samples|num_samples|supersample)$", 0, 4096),
+    (r"(^|\.)threads$", 0, 256),
+]]
+MAX_INT = 1 << 53  # any other integer: what JSON and float64 carry exactly
+
+
+def _walk(value: Any, path: str, depth: int = 0) -> Iterator[tuple[str, Any]]:
+    """(dotted path, leaf) pairs; iterative depth check first, so 400 nested lists cost nothing."""
+    stack = [(value, path, depth)]
+    while stack:
+        item, where, level = stack.pop()
+        if level > MAX_DEPTH:
+            raise RequestInvalid(where or "body", f"nested more than {MAX_DEPTH} levels deep")
+        if isinstance(item, dict):
+            for key, sub in item.items():
+                yield f"{where}.{key}" if where else str(key), key
+                stack.append((sub, f"{where}.{key}" if where else str(key), level + 1))
+        elif isinstance(item, (list, tuple)):
+            for index, sub in enumerate(item):
+                stack.append((sub, f"{where}[{index}]", level + 1))
+        else:
+            yield where, item
+
+
+def check_string(text: str, field: str) -> None:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise RequestInvalid(field, "is not valid Unicode text (a lone surrogate)") from None
+    if _CONTROL.search(text):
+        raise RequestInvalid(field, "contains a control character (NUL, ...)")
+
+
+def check_body(body: dict[str, Any]) -> None:
+    """Depth and string sanitation of a request body, keys included."""
+    for where, leaf in _walk(body, ""):
+        if isinstance(leaf, str):
+            check_string(leaf, where or "body")
+
+
+def _cap(key: str) -> tuple[int, int] | None:
+    for pattern, lo, hi in CAPS:
+        if pattern.search(key):
+            return lo, hi
+    return None
+
+
+def check_number(key: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return
+    if isinstance(value, float) and not math.isfinite(value):
+        raise RequestInvalid(key, f"must be a finite number, not {value}")
+    cap = _cap(re.sub(r"\[\d+\]$", "", key))
+    if cap is not None:
+        lo, hi = cap
+        if not lo <= value <= hi:
+            raise RequestInvalid(key, f"must be between {lo} and {hi} on this server (got {value})")
+    elif abs(value) > MAX_INT:
+        raise RequestInvalid(key, f"must be at most {MAX_INT:.0e} in magnitude")
+
+
+def check_override_values(overrides: list[str]) -> None:
+    """Caps and finiteness of the values a request sets, before composition (which would
+    act on them: ``moe.num_experts=1000000`` overflows the capacity factors)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        parsed = OverridesParser.create().parse_overrides([str(o) for o in overrides])
+    except Exception as exc:  # noqa: BLE001 - the parser names the bad token
+        raise RequestInvalid("overrides", str(exc).strip().splitlines()[0]) from None
+    for item in parsed:
+        key = item.key_or_group
+        if item.is_sweep_override() or item.value_type is None:
+            continue
+        for where, leaf in _walk(item.value(), key):
+            check_number(where, leaf)
+
+
+def family_kwargs(conf_dir: Path, family: str) -> set[str] | None:
+    """The constructor options an expert family declares (its conf/expert YAML), or None."""
+    import yaml
+
+    path = conf_dir / "expert" / f"{family}.yaml"
+    if not path.is_file():
+        return None
+    data = yaml.safe_load(path.read_text()) or {}
+    kwargs = data.get("kwargs")
+    return set(kwargs) if isinstance(kwargs, dict) else None
+
+
+def check_config(cfg: dict[str, Any], conf_dir: Path) -> None:
+    """Finite numbers, caps, known expert options and a safe experiment name."""
+    for where, leaf in _walk(cfg, ""):
+        if where.startswith(("hydra", "workdir", "scene.")):
+            continue  # the server's own keys; a scene spec's numbers are the scene's
+        check_number(where, leaf)
+        if isinstance(leaf, str):
+            check_string(leaf, where)
+    expert = cfg.get("expert") or {}
+    known = family_kwargs(conf_dir, str(expert.get("family", "")))
+    if known is not None:
+        unknown = sorted(set(expert.get("kwargs") or {}) - known)
+        if unknown:
+            raise RequestInvalid(f"expert.kwargs.{unknown[0]}",
+                                 f"is not an option of the {expert.get('family')} family; known: {', '.join(sorted(known))}")
+    experiment = ((cfg.get("tracking") or {}).get("experiment"))
+    if experiment is not None and not (isinstance(experiment, str) and SAFE_NAME.match(experiment)):
+        raise RequestInvalid("tracking.experiment", "must be 1-100 letters, digits, '_', '.', '-', starting with a "
+                                                   "letter or digit")
+
+
+def override_axis_length(override: Any) -> int:
+    """How many values a parsed Hydra override takes (1 unless it is a sweep), without expanding it."""
+    from hydra.core.override_parser.types import ChoiceSweep, Glob, IntervalSweep, RangeSweep
+
+    key = override.get_key_element()
+    value = override.value()
+    if isinstance(value, Glob):
+        raise RequestInvalid(key, "glob() sweeps are not supported by the service; list the options")
+    if not override.is_sweep_override():
+        return 1
+    if isinstance(value, IntervalSweep):
+        raise RequestInvalid(key, "interval() is a range of real numbers, not a list of jobs; use range() or a list")
+    if isinstance(value, RangeSweep):
+        start, stop, step = value.start, value.stop, value.step
+        if not step:
+            raise RequestInvalid(key, "range() step must not be 0")
+        return max(0, math.ceil((stop - start) / step))
+    if isinstance(value, ChoiceSweep):
+        return len(value.list)
+    raise RequestInvalid(key, "is a kind of sweep the service does not support")
+
+
+def sweep_size(overrides: list[str], grid: dict[str, list[Any]], cap: int) -> int:
+    """Jobs in the sweep: the product of the axes' lengths; 422 above ``cap`` (checked as the
+    product grows, so no intermediate number is large either)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    total = 1
+    for key, values in grid.items():
+        total *= len(values) if isinstance(values, list) else 1
+        if total > cap:
+            raise RequestInvalid("grid", f"more than {cap} jobs (at most {cap} per sweep)")
+    try:
+        parsed = OverridesParser.create().parse_overrides([str(o) for o in overrides])
+    except Exception as exc:  # noqa: BLE001 - the parser names the bad token
+        raise RequestInvalid("overrides", str(exc).strip().splitlines()[0]) from None
+    for item in parsed:
+        total *= override_axis_length(item)
+        if total > cap:
+            raise RequestInvalid("grid", f"more than {cap} jobs (at most {cap} per sweep)")
+    return total

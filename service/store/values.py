@@ -1,0 +1,50 @@
+"""Plain values crossing the store's boundary (no ORM session attached) and its errors."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+@dataclass
+class NewStage:
+    name: str
+    kind: str
+    key: str
+    deps: list[str]
+    spec: dict[str, Any]
+
+@dataclass
+class NewJob:
+    request: dict[str, Any]
+    overrides: list[str]
+    config: dict[str, Any]
+    stages: list[NewStage]
+    name: str | None = None
+    plan_meta: dict[str, Any] = field(default_factory=dict)
+
+@dataclass
+class Submission:
+    created: bool
+    job_ids: list[str]
+    sweep_id: str | None = None
+
+@dataclass
+class StartDecision:
+    """What a stage task does next: run | done | wait | stale | skip | give_up."""
+
+    action: str
+    reason: str = ""
+    outputs: dict[str, Any] | None = None
+    attempt: int = 0
+    inputs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    spec: dict[str, Any] = field(default_factory=dict)
+
+class IdempotencyConflict(Exception):
+    """The Idempotency-Key was used before with a different request."""
+
+class NotFound(Exception):
+    pass
+
+class Conflict(Exception):
+    pass
+
