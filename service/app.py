@@ -17,12 +17,13 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 
 from service.api.docs import install_docs
 from service.api.routes import router
 from service.api.schemas import HealthOut
 from service.auth import TokenRegistry, local_token, parse_tokens
-from service.middleware import BodySizeLimit
+from service.middleware import BodySizeLimit, validation_error
 from service.orchestrate import CeleryDispatcher, Dispatcher, DispatchLoop
 from service.planning import Planner
 from service.settings import Settings, load_settings
@@ -116,6 +117,7 @@ def create_app(
         redoc_url=None,
     )
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_exception_handler(RequestValidationError, validation_error)
     app.include_router(router)
     install_docs(app)
 

@@ -2,9 +2,31 @@
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
+from fastapi import Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+
+
+class AsciiJSONResponse(JSONResponse):
+    """JSON with non-ASCII escaped: a body that echoes a lone surrogate stays encodable."""
+
+    def render(self, content: Any) -> bytes:
+        return json.dumps(content, ensure_ascii=True, allow_nan=False, separators=(",", ":")).encode("ascii")
+
+
+async def validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    """FastAPI's 422 for a body that does not match the schema, with ``field`` named like ours
+    and the offending input echoed safely (FastAPI's own handler answers 500 on "\ud800")."""
+    items = []
+    for error in jsonable_encoder(exc.errors()):
+        loc = [part for part in error.get("loc", []) if part != "body"]
+        error["field"] = ".".join(str(p) for p in loc) or "body"
+        items.append(error)
+    return AsciiJSONResponse({"detail": items}, status_code=422)
 
 
 class BodySizeLimit:

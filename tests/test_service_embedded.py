@@ -1,9 +1,11 @@
-"""The embedded mode (no server at all): ``uvicorn`` with nothing configured starts its own
-worker process, keeps jobs, broker and results in SQLite files of the state folder, and
-survives a hard crash of both the API and its worker.
+"""The embedded mode (no server at all): ``uvicorn`` with nothing configured runs the stage
+graph itself, one spawned process per stage, and keeps every record in SQLite files of the
+state folder.  Tested: concurrent jobs all succeed; a stage process SIGKILLed mid-stage is
+resumed at once from its checkpoint; an API SIGKILLed mid-stage leaves its stage process
+running to the end, and the restarted API carries on; cancelling ends the job.
 
 The stage runner is the fake, resumable one (``service.testing``); real pipelines run the
-same way (test_service_e2e.py covers them with Redis and PostgreSQL).
+same way (``bench/soak.py`` runs the tiny preset).
 """
 
 from __future__ import annotations
@@ -24,15 +26,17 @@ TOKEN = "embedded-token-0123456789"
 HEADERS = {"Authorization": f"Bearer {TOKEN}"}
 
 
-def children(pid: int) -> list[int]:
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
+def stage_processes() -> dict[int, str]:
+    """pid -> command line of every live ``service.stage_process`` on this machine."""
+    out = {}
+    for cmd in Path("/proc").glob("[0-9]*/cmdline"):
         try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
+            text = cmd.read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (cmd.parent / "stat").read_text().rsplit(")", 1)[1].split()[0]
         except OSError:
             continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
+        if "service.stage_process" in text and state != "Z":
+            out[int(cmd.parent.name)] = text
     return out
 
 
@@ -42,64 +46,107 @@ def wait_job(base, job_id, timeout=150):
         job = httpx.get(f"{base}/jobs/{job_id}", headers=HEADERS, timeout=30).json()
         if job["state"] not in ("queued", "running"):
             return job
-        time.sleep(0.5)
+        time.sleep(0.3)
     raise AssertionError(f"job still {job['state']}: {job['progress']}")
 
 
-def test_embedded_mode_runs_jobs_and_survives_a_crash_of_api_and_worker(tmp_path):
+def wait_checkpoint(ckpt: Path, step: int, log: Path, timeout=120) -> None:
+    deadline = time.monotonic() + timeout
+    while not (ckpt.is_file() and json.loads(ckpt.read_text())["step"] >= step):
+        assert time.monotonic() < deadline, log.read_text()[-3000:] if log.is_file() else "no worker.log"
+        time.sleep(0.05)
+
+
+@pytest.fixture
+def embedded(tmp_path):
     env = service_env({
         "MOENERF_STATE_DIR": str(tmp_path / "state"),
         "MOENERF_API_TOKENS": f"me:{TOKEN}",
         "MOENERF_TRACKING_ENABLED": "false",
         "MOENERF_STAGE_RUNNER": "service.testing:fake_run_stage",
-        "MOENERF_STAGE_LOCK_TTL": "3",
-        "MOENERF_LOCK_RETRY_SECONDS": "0.5",
-        "MOENERF_WORKER_MAX_TASKS_PER_CHILD": "1000",
+        "MOENERF_STAGE_LOCK_TTL": "60",  # long: a resume must not wait for it
+        "MOENERF_WORKER_CONCURRENCY": "2",
         "MOENERF_DISPATCH_POLL_SECONDS": "0.5",
     })
     port = free_port()
-    base = f"http://127.0.0.1:{port}"
     procs = []
-    try:
-        api = start_fake_api(env, port, tmp_path, "api1")
+    before = set(stage_processes())
+
+    def start(name):
+        api = start_fake_api(env, port, tmp_path, name)
         procs.append(api)
-        assert httpx.get(f"{base}/health", timeout=10).json()["embedded_worker"] == "alive"
-        r = httpx.post(f"{base}/jobs", headers=HEADERS, timeout=30,
-                       json={"overrides": ["fake.experts=1", "fake.steps=20", "fake.step_seconds=0.25"]})
-        assert r.status_code == 202
-        job = r.json()
-        key = next(s["key"] for s in job["stages"] if s["name"] == "pretrain/expert0")
-        ckpt = tmp_path / "state" / "work" / "fake-stages" / key[:16] / "checkpoint.json"
-        deadline = time.monotonic() + 120
-        while not (ckpt.is_file() and json.loads(ckpt.read_text())["step"] >= 3):
-            assert time.monotonic() < deadline, (tmp_path / "state" / "worker.log").read_text()[-3000:]
-            time.sleep(0.05)
-        # hard crash: the embedded worker (and its pool) and the API, all SIGKILLed
-        for pid in children(api.pid):
-            with_group = os.getpgid(pid)
-            os.killpg(with_group, signal.SIGKILL)
-        api.kill()
-        assert not api.alive()
+        return api
 
-        api2 = start_fake_api(env, port, tmp_path, "api2")
-        procs.append(api2)
-        done = wait_job(base, job["id"])
-        assert done["state"] == "succeeded", done["reason"]
-        stage = next(s for s in done["stages"] if s["name"] == "pretrain/expert0")
-        assert stage["attempts"] == 2 and stage["training"]["start_step"] >= 3  # resumed, not restarted
-        runs = [e for e in read_executions(tmp_path / "state" / "work") if e["key"] == key]
-        assert [e["event"] for e in runs] == ["start", "start", "end"]
-        for name in ("jobs.sqlite", "celery-broker.sqlite", "celery-results.sqlite"):
-            assert (tmp_path / "state" / name).is_file()
-    finally:
-        for proc in procs:
-            for pid in children(proc.pid):
-                with_suppress_kill(pid)
-            proc.stop()
+    yield start, f"http://127.0.0.1:{port}", tmp_path / "state"
+    for proc in procs:
+        proc.stop()
+    for pid in set(stage_processes()) - before:  # none should be left; do not leak them if one is
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+            raise AssertionError(f"stage process {pid} outlived the test")
 
 
-def with_suppress_kill(pid: int) -> None:
-    try:
-        os.killpg(os.getpgid(pid), signal.SIGKILL)
-    except (ProcessLookupError, PermissionError):
-        pass
+def test_concurrent_jobs_all_succeed_and_a_killed_stage_process_resumes_at_once(embedded):
+    start, base, state = embedded
+    start("api1")
+    assert httpx.get(f"{base}/health", timeout=10).json()["embedded_worker"] == "alive"
+    jobs = [httpx.post(f"{base}/jobs", headers=HEADERS, timeout=30,
+                       json={"overrides": ["fake.experts=2", "fake.steps=4", "fake.step_seconds=0.05", f"seed={i}"]}).json()
+            for i in range(4)]
+    slow = httpx.post(f"{base}/jobs", headers=HEADERS, timeout=30,
+                      json={"overrides": ["fake.experts=1", "fake.steps=40", "fake.step_seconds=0.1", "seed=99"]}).json()
+    key = next(s["key"] for s in slow["stages"] if s["name"] == "pretrain/expert0")
+    wait_checkpoint(state / "work" / "fake-stages" / key[:16] / "checkpoint.json", 3, state / "worker.log")
+    victim = [pid for pid, cmd in stage_processes().items() if slow["id"] in cmd and "pretrain/expert0" in cmd]
+    assert len(victim) == 1
+    killed_at = time.monotonic()
+    os.kill(victim[0], signal.SIGKILL)
+    done = [wait_job(base, job["id"]) for job in [*jobs, slow]]
+    assert [d["state"] for d in done] == ["succeeded"] * 5, [d["reason"] for d in done]
+    stage = next(s for s in done[-1]["stages"] if s["name"] == "pretrain/expert0")
+    assert stage["attempts"] == 2 and stage["training"]["start_step"] >= 3  # resumed, not restarted
+    runs = [e for e in read_executions(state / "work") if e["key"] == key]
+    assert [e["event"] for e in runs] == ["start", "start", "end"]
+    # resumed at once: long before the 60 s lease of the dead process could have expired
+    assert runs[1]["start"] - time.time() + (time.monotonic() - killed_at) < 30
+    assert not (state / "celery-broker.sqlite").exists()
+
+
+def test_a_killed_api_leaves_its_stage_running_and_the_next_api_carries_on(embedded):
+    start, base, state = embedded
+    api = start("api1")
+    job = httpx.post(f"{base}/jobs", headers=HEADERS, timeout=30,
+                     json={"overrides": ["fake.experts=1", "fake.steps=30", "fake.step_seconds=0.1"]}).json()
+    key = next(s["key"] for s in job["stages"] if s["name"] == "pretrain/expert0")
+    ckpt = state / "work" / "fake-stages" / key[:16] / "checkpoint.json"
+    wait_checkpoint(ckpt, 3, state / "worker.log")
+    running = [pid for pid, cmd in stage_processes().items() if job["id"] in cmd]
+    assert len(running) == 1
+    api.kill()  # SIGKILL to the API alone: its stage process is in a session of its own
+    # the stage goes on after its API died (a positive signal: its checkpoint advances)
+    step = json.loads(ckpt.read_text())["step"]
+    wait_checkpoint(ckpt, step + 3, state / "worker.log", timeout=30)
+    start("api2")
+    done = wait_job(base, job["id"])
+    assert done["state"] == "succeeded", done["reason"]
+    stage = next(s for s in done["stages"] if s["name"] == "pretrain/expert0")
+    assert stage["attempts"] == 1 and stage["training"]["start_step"] == 0  # finished by its first process
+    runs = [e for e in read_executions(state / "work") if e["key"] == key]
+    assert [e["event"] for e in runs] == ["start", "end"] and runs[0]["pid"] == running[0]
+
+
+def test_cancel_interrupts_the_running_stage(embedded):
+    start, base, state = embedded
+    start("api1")
+    job = httpx.post(f"{base}/jobs", headers=HEADERS, timeout=30,
+                     json={"overrides": ["fake.experts=1", "fake.steps=200", "fake.step_seconds=0.1"]}).json()
+    key = next(s["key"] for s in job["stages"] if s["name"] == "pretrain/expert0")
+    wait_checkpoint(state / "work" / "fake-stages" / key[:16] / "checkpoint.json", 2, state / "worker.log")
+    r = httpx.post(f"{base}/jobs/{job['id']}/cancel", headers=HEADERS, timeout=30)
+    assert r.status_code == 200 and r.json()["state"] == "cancelled"
+    deadline = time.monotonic() + 30
+    while any(job["id"] in cmd for cmd in stage_processes().values()):
+        assert time.monotonic() < deadline, "the cancelled stage kept running"
+        time.sleep(0.1)
+    runs = [e for e in read_executions(state / "work") if e["key"] == key]
+    assert [e["event"] for e in runs] == ["start"]  # interrupted: it never ended normally

@@ -15,6 +15,7 @@ import pytest
 
 from service import worker as worker_mod
 from service.auth import token_hash
+from service.execution import JobLogHandler
 from service.store import JobStore
 from service.orchestrate import CeleryDispatcher, build_canvas, waves
 from service.settings import Settings
@@ -59,6 +60,21 @@ def submit(env, overrides=()):
     ids = env["dispatcher"].dispatch(job_id, job.round, [(s.name, s.deps) for s in job.stages])
     env["store"].mark_dispatched(job_id, job.round, ids)
     return job_id
+
+
+def wait_task(env, task_id: str, states=("SUCCESS",), timeout: float = 30.0):
+    """A positive signal that the worker handled a task: its result reached one of ``states``."""
+    result = env["app"].AsyncResult(task_id)
+    deadline = time.monotonic() + timeout
+    while result.state not in states:
+        assert time.monotonic() < deadline, f"task {task_id} still {result.state}"
+        time.sleep(0.05)
+    return result
+
+
+def drain(env) -> None:
+    """Run a sentinel job to its end: the (solo, FIFO) worker has handled what came before."""
+    assert wait_terminal(env["store"], submit(env, ["fake.experts=1", f"seed={time.time_ns()}"])).state == "succeeded"
 
 
 def wait_terminal(store: JobStore, job_id: str, timeout: float = 30.0):
@@ -129,7 +145,7 @@ def test_a_failing_stage_fails_the_job_with_its_reason_and_stops_the_graph(env):
     states = {s.name: s.state for s in job.stages}
     assert states["pretrain/expert1"] == "failed"
     assert states["finetune/top1"] == states["report"] == "pending"  # never started
-    time.sleep(0.5)
+    drain(env)  # whatever the worker had queued for this job has been handled by now
     assert env["store"].get_job(job_id).stages[-1].state == "pending"
 
 
@@ -156,9 +172,10 @@ def test_a_held_stage_lock_makes_the_task_wait_not_run_twice(env):
     assert store.acquire_lock(scene_key, "someone-else", ttl=30)
     job_id = store.submit(owner_hash="o", owner_name="o", jobs=[new]).job_ids[0]
     job = store.get_job(job_id)
-    store.mark_dispatched(job_id, 0, env["dispatcher"].dispatch(job_id, 0, [(s.name, s.deps) for s in job.stages]))
-    time.sleep(1.0)
-    assert store.get_job(job_id).stages[0].state == "pending"  # waiting on the lock
+    ids = env["dispatcher"].dispatch(job_id, 0, [(s.name, s.deps) for s in job.stages])
+    store.mark_dispatched(job_id, 0, ids)
+    wait_task(env, ids["scene"], states=("RETRY",))  # the task found the lock held and backed off
+    assert store.get_job(job_id).stages[0].state == "pending" and store.get_job(job_id).stages[0].attempts == 0
     store.release_lock(scene_key, "someone-else")
     job = wait_terminal(store, job_id)
     assert job.state == "succeeded" and job.stages[0].attempts == 1
@@ -182,12 +199,12 @@ def test_tasks_of_a_superseded_round_and_of_a_cancelled_job_do_nothing(env):
     job_id = store.submit(owner_hash="o", owner_name="o", jobs=[new]).job_ids[0]
     store.redispatch_active()  # round 1 now: round 0's messages are stale
     job = store.get_job(job_id)
-    env["dispatcher"].dispatch(job_id, 0, [(s.name, s.deps) for s in job.stages])
-    time.sleep(1.0)
+    ids = env["dispatcher"].dispatch(job_id, 0, [(s.name, s.deps) for s in job.stages])
+    assert wait_task(env, ids["scene"]).result["action"] == "skip"  # handled: dropped as stale
     assert env["calls"] == [] and store.get_job(job_id).state == "queued"
     store.cancel(job_id, "o", "changed my mind")
-    env["dispatcher"].dispatch(job_id, 1, [(s.name, s.deps) for s in job.stages])
-    time.sleep(1.0)
+    ids = env["dispatcher"].dispatch(job_id, 1, [(s.name, s.deps) for s in job.stages])
+    assert wait_task(env, ids["scene"]).result["action"] == "skip"  # handled: the job is cancelled
     assert env["calls"] == []
     assert store.get_job(job_id).state == "cancelled"
 
@@ -198,7 +215,7 @@ def test_stage_logs_are_captured_without_secrets(env):
     store = env["store"]
     secret = "super-secret-token-xyz"
     settings = env["settings"]
-    handler = worker_mod.JobLogHandler(store, "job-log", "stage", [secret])
+    handler = JobLogHandler(store, "job-log", "stage", [secret])
     logging.getLogger("pipelines.test").setLevel(logging.INFO)  # the test worker sets the root to ERROR
     logging.getLogger("pipelines.test").addHandler(handler)
     try:
