@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import threading
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -79,6 +80,7 @@ def create_app(
         app.state.store = store
         app.state.tokens = TokenRegistry(pairs or [local_token(settings.state_dir)])
         app.state.planner = planner or Planner(settings)
+        threading.Thread(target=app.state.planner.prewarm, name="moenerf-prewarm", daemon=True).start()
         loop = executor = None
         chosen = dispatcher
         if chosen is None and not settings.is_embedded:

@@ -29,6 +29,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from service.store import NewJob, NewStage
+from service.composition import Composer
 from service.errors import RequestInvalid
 from service.limits import check_body, check_config, check_override_values, sweep_size
 from service.settings import Settings
@@ -196,9 +197,11 @@ class Planner:
     def __init__(self, settings: Settings):
         self.settings = settings
         self._cache: OrderedDict[tuple, dict[str, Any]] = OrderedDict()
+        self._plans: OrderedDict[tuple, tuple] = OrderedDict()
         self._inflight: dict[tuple, Future] = {}
         self._cache_lock = threading.Lock()
         self._scenes: tuple[tuple, list[dict[str, Any]]] | None = None
+        self.composer = Composer(settings.conf_dir)
 
     def _conf_fingerprint(self) -> tuple:
         root = self.settings.conf_dir
@@ -208,10 +211,11 @@ class Planner:
         """``compose_config`` (pure, but ~1 s of Hydra work), memoised per override list and
         state of the conf/ folder: retries and sweeps over the same points compose once, and
         concurrent requests for one config wait for a single composition."""
-        from pipelines.config import ConfigValidationError, compose_config
+        from pipelines.config import ConfigValidationError
 
         overrides = normalise(overrides)
-        key = (tuple(overrides), self._conf_fingerprint())
+        stamp = self._conf_fingerprint()
+        key = (tuple(overrides), stamp)
         with self._cache_lock:
             hit = self._cache.get(key)
             if hit is not None:
@@ -227,7 +231,7 @@ class Planner:
                 raise RequestInvalid(result.field, result.reason)
             return copy.deepcopy(result)
         try:
-            cfg: dict[str, Any] | RequestInvalid = compose_config(overrides, config_dir=self.settings.conf_dir)
+            cfg: dict[str, Any] | RequestInvalid = self.composer.compose(overrides, stamp)
         except ConfigValidationError as exc:
             cfg = RequestInvalid(exc.field, exc.reason)
         except (ArithmeticError, RecursionError, MemoryError, ValueError, TypeError) as exc:
@@ -321,21 +325,48 @@ class Planner:
     def server_overrides(self) -> list[str]:
         return [f"workdir={render_value(str(self.settings.work_root), 'workdir')}", "cache=true"]
 
+    PRESETS = ([], ["experiment=tiny"], ["experiment=quick"], ["experiment=paper"])
+
+    def prewarm(self) -> None:
+        """Compose the presets' config-group choices once (a background thread at startup):
+        the first request of each then costs a value update, not a full Hydra composition."""
+        for overrides in self.PRESETS:
+            try:
+                self._planned(list(overrides) + self.server_overrides())
+            except Exception:  # noqa: BLE001 - a broken preset is reported to the request that uses it
+                pass
+
+    def _planned(self, overrides: list[str]) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any]]:
+        """(config, stage specs, plan meta) of composed overrides, memoised alongside the
+        composition; not for dataset scenes, whose stage keys hash the files on disk now."""
+        from pipelines.graph import build_plan
+
+        key = (tuple(normalise(overrides)), self._conf_fingerprint())
+        with self._cache_lock:
+            hit = self._plans.get(key)
+        if hit is not None:
+            return copy.deepcopy(hit)
+        cfg = self._compose(overrides)
+        check_config(cfg, self.settings.conf_dir)
+        plan = build_plan(cfg)  # stage keys and meta never depend on the job's name
+        result = (cfg, [s.to_dict() for s in plan.stages], dict(plan.meta))
+        if (cfg.get("scene") or {}).get("kind") != "dataset":
+            with self._cache_lock:
+                self._plans[key] = copy.deepcopy(result)
+                while len(self._plans) > self.CACHE_SIZE:
+                    self._plans.popitem(last=False)
+        return result
+
     def plan(self, user_overrides: list[str], request: dict[str, Any], name: str | None,
              shown: list[str] | None = None) -> NewJob:
         """``user_overrides`` composed with the server's; the job record keeps ``shown``."""
-        from pipelines.graph import build_plan
-
         check_override_values(user_overrides)
-        overrides = user_overrides + self.server_overrides()
-        cfg = self._compose(overrides)
-        check_config(cfg, self.settings.conf_dir)
+        cfg, specs, meta = self._planned(user_overrides + self.server_overrides())
         if name:
-            cfg["name"] = name
-        plan = build_plan(cfg)
-        stages = [NewStage(name=s.name, kind=s.kind, key=s.key, deps=list(s.deps), spec=s.to_dict()) for s in plan.stages]
-        return NewJob(request=request, overrides=list(user_overrides if shown is None else shown), config=cfg, stages=stages,
-                      name=name or plan.meta.get("name"), plan_meta=dict(plan.meta))
+            cfg["name"] = meta["name"] = name
+        stages = [NewStage(name=s["name"], kind=s["kind"], key=s["key"], deps=list(s["deps"]), spec=s) for s in specs]
+        return NewJob(request=request, overrides=list(user_overrides if shown is None else shown), config=cfg,
+                      stages=stages, name=name or meta.get("name"), plan_meta=meta)
 
     def plan_job(self, body: dict[str, Any]) -> NewJob:
         check_body(body)

@@ -70,6 +70,9 @@ class FakePlanner(Planner):
     def builtin_scenes(self) -> list[dict[str, Any]]:
         return [{"option": "diffuse", "name": "diffuse", "description": "fake"}]
 
+    def prewarm(self) -> None:
+        """Nothing to compose."""
+
     def plan(self, user_overrides: list[str], request: dict[str, Any], name: str | None,
              shown: list[str] | None = None) -> NewJob:
         options: dict[str, Any] = {}
