@@ -35,7 +35,8 @@ def install_docs(app: FastAPI) -> None:
             swagger_css_url=f"{STATIC_PREFIX}/swagger-ui.css",
             swagger_favicon_url=f"{STATIC_PREFIX}/favicon.png",
             oauth2_redirect_url="/docs/oauth2-redirect",
-            swagger_ui_parameters={"persistAuthorization": True, "tryItOutEnabled": True},
+            # validatorUrl None: Swagger UI would otherwise fetch a badge from validator.swagger.io
+            swagger_ui_parameters={"persistAuthorization": True, "tryItOutEnabled": True, "validatorUrl": None},
         )
 
     @app.get("/docs/oauth2-redirect", include_in_schema=False)
