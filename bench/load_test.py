@@ -16,7 +16,7 @@ its peak VmHWM from /proc).
     python bench/load_test.py --distinct 300        # every submission a new config (cold composes)
     python bench/load_test.py --redis redis://127.0.0.1:6379/15 --database-url postgresql+psycopg://...
 
-``--distinct`` configs are cycled through (``seed=i``): the API memoises composed configs,
+``--distinct`` configs are cycled through (``seed=i``; default: all distinct): the API memoises composed configs,
 so a config it has seen costs a lookup, a new one a Hydra composition (~1 s on 2 busy cores).
 """
 
@@ -153,12 +153,41 @@ async def run_clients(args, base: str) -> dict:
             "listed": listed, "wall": wall, "transport_retries": transport_retries}
 
 
+def warm_up(args, base: str) -> tuple[float, str]:
+    """One submission before the clock starts (not counted): the API composes the presets'
+    config-group choices at startup, in the background; this waits for that."""
+    import httpx
+
+    t0 = time.perf_counter()
+    body = {"overrides": list(args.overrides) + ["seed=-1"], "name": "warm-up"}
+    r = httpx.post(f"{base}/jobs", json=body, headers={"Authorization": f"Bearer {args.token}"}, timeout=300)
+    r.raise_for_status()
+    return time.perf_counter() - t0, r.json()["id"]
+
+
+def sweep_refusal(args, base: str, pid: int | None, repeats: int = 5) -> dict:
+    """A sweep of 10^9 points (three range(0,1000) axes): its latency and the API's RSS around it."""
+    import httpx
+
+    body = {"overrides": ["train.pretrain.steps=range(0,1000)", "moe.lambda_aux=range(0,1000)", "seed=range(0,1000)"]}
+    before = proc_memory(pid) if pid else {}
+    times, codes = [], set()
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        r = httpx.post(f"{base}/sweeps", json=body, headers={"Authorization": f"Bearer {args.token}"}, timeout=60)
+        times.append(time.perf_counter() - t0)
+        codes.add(r.status_code)
+    after = proc_memory(pid) if pid else {}
+    return {"times": times, "codes": codes, "before": before, "after": after}
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--clients", type=int, default=50)
     p.add_argument("--requests", type=int, default=300, help="first submissions in all (retries come on top)")
     p.add_argument("--time-limit", type=float, default=240.0, help="stop issuing new submissions after this (s)")
-    p.add_argument("--distinct", type=int, default=10, help="distinct configs cycled through (seed=i)")
+    p.add_argument("--distinct", type=int, default=None, help="distinct configs cycled through (seed=i; default: every "
+                   "submission its own config)")
     p.add_argument("--retry-share", type=float, default=0.2, help="share of submissions retried with the same key")
     p.add_argument("--planner", choices=["real", "fake"], default="real")
     p.add_argument("--overrides", nargs="*", default=None, help="base overrides (default: experiment=tiny, or none for fake)")
@@ -167,6 +196,8 @@ def main() -> int:
     p.add_argument("--redis", help="broker+results URL for the started API (default: embedded SQLite broker)")
     p.add_argument("--database-url", help="job store of the started API (default: SQLite)")
     args = p.parse_args()
+    if args.distinct is None:
+        args.distinct = args.requests
     if args.overrides is None:
         args.overrides = ["experiment=tiny"] if args.planner == "real" else []
 
@@ -178,6 +209,8 @@ def main() -> int:
         else:
             proc, base = start_server(args, tmp)
             pid = proc.pid
+        warm, warm_id = warm_up(args, base)
+        refusal = sweep_refusal(args, base, pid)
         before = proc_memory(pid) if pid else {}
         res = asyncio.run(run_clients(args, base))
         after = proc_memory(pid) if pid else {}
@@ -187,6 +220,7 @@ def main() -> int:
         shutil.rmtree(tmp, ignore_errors=True)
 
     first, retried = res["first"], res["retried"]
+    res["listed"] = [j for j in res["listed"] if j != warm_id]
     ids = list(res["by_key"].values())
     unique_ids = set(ids)
     exactly_one = (len(unique_ids) == len(ids) and res["mismatched"] == 0
@@ -203,6 +237,11 @@ def main() -> int:
     listed = len(res["listed"])
     print(f"  jobs in the store    : {listed} for {len(ids)} idempotency keys; duplicates: {len(ids) - len(unique_ids)}"
           f" -> each submission created exactly one job: {'yes' if exactly_one else 'NO'}")
+    print(f"  warm-up submission   : {warm:.2f} s (not counted; waits for the presets' composition at startup)")
+    times = refusal["times"]
+    print(f"  10^9-point sweep     : answered {sorted(refusal['codes'])} in {min(times) * 1000:.1f}-{max(times) * 1000:.1f} ms "
+          f"({len(times)} tries); API RSS {refusal['before'].get('VmRSS', float('nan')):.1f} -> "
+          f"{refusal['after'].get('VmRSS', float('nan')):.1f} MiB")
     if after:
         print(f"  API resident memory  : {after.get('VmRSS', float('nan')):.0f} MiB after the load "
               f"(peak {after.get('VmHWM', float('nan')):.0f} MiB; {before.get('VmRSS', float('nan')):.0f} MiB before)")
