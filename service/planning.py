@@ -1,190 +1,40 @@
 """From an HTTP request to job records: overrides -> composed config -> stage plan.
 
-Validation is the Hydra composition the CLI does (``pipelines.config.compose_config``), plus
-what a shared server must refuse and a laptop need not:
-
-- keys the server owns: ``workdir``, ``cache`` (a redelivered stage relies on it), the
-  tracking store, ``hydra.*``, and every path-valued key (``scene.path``,
-  ``eval.lpips_weights``) -- datasets are chosen by name, under the data root;
-- values that reach outside the request: ``${...}`` interpolations (``${oc.env:...}``
-  would copy the server's environment into the job record) and anything path-like;
-- a dataset name that is absolute, has ``..``, or resolves (symlinks included) outside
-  the data root.
-
-Every refusal is a :class:`RequestInvalid` naming the field and the reason (-> HTTP 422).
+Validation is the Hydra composition the CLI does (``pipelines.config.compose_config``, made
+fast by :mod:`service.composition`), plus what a shared server must refuse and a laptop
+need not (:mod:`service.overrides`: what a request may set; :mod:`service.limits`: sizes,
+numbers, strings).  Every refusal is a :class:`RequestInvalid` naming the field and the
+reason (-> HTTP 422), raised before anything is stored.
 """
 
 from __future__ import annotations
 
 import copy
-import hashlib
 import itertools
-import json
 import math
-import re
 import threading
 from collections import OrderedDict
 from concurrent.futures import Future
-from pathlib import Path, PurePosixPath
 from typing import Any
 
-from service.store import NewJob, NewStage
 from service.composition import Composer
 from service.errors import RequestInvalid
 from service.limits import check_body, check_config, check_override_values, sweep_size
+from service.overrides import (
+    MAX_OVERRIDES,
+    unquote,
+    check_override,
+    config_to_overrides,
+    fingerprint,
+    normalise,
+    reject_sweep_syntax,
+    render_value,
+    resolve_dataset,
+)
 from service.settings import Settings
+from service.store import NewJob, NewStage
 
 __all__ = ["Planner", "RequestInvalid", "check_body", "fingerprint"]
-
-SERVER_KEYS = ("workdir", "cache", "hydra", "tracking.uri", "tracking.artifact_location", "tracking.enabled",
-               "scene.path", "eval.lpips_weights")
-SERVER_GROUPS = ("tracking", "hydra")  # config groups a request may not select
-_KEY = re.compile(r"^(\+\+|\+)?[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z0-9_]+)*$")
-_BARE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
-_DATASET_PART = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
-MAX_OVERRIDES = 200
-MAX_OVERRIDE_LEN = 500
-
-
-# ---- structured JSON -> overrides ---------------------------------------------------------------
-
-
-def render_value(value: Any, field: str) -> str:
-    """A JSON value in Hydra's override grammar (strings quoted unless plainly bare)."""
-    if value is None:
-        return "null"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise RequestInvalid(field, "must be a finite number")
-        return repr(value)
-    if isinstance(value, str):
-        if _BARE.match(value) and value.lower() not in ("null", "true", "false", "nan", "inf"):
-            return value
-        return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
-    if isinstance(value, list):
-        return "[" + ",".join(render_value(v, field) for v in value) + "]"
-    if isinstance(value, dict):
-        items = []
-        for k, v in value.items():
-            if not isinstance(k, str) or not _BARE.match(k):
-                raise RequestInvalid(field, f"key {k!r} is not a plain name")
-            items.append(f"{k}:{render_value(v, f'{field}.{k}')}")
-        return "{" + ",".join(items) + "}"
-    raise RequestInvalid(field, f"unsupported value type {type(value).__name__}")
-
-
-def config_to_overrides(config: dict[str, Any], prefix: str = "") -> list[str]:
-    """``{"moe": {"num_experts": 4}, "scene": "glossy"}`` -> ``["moe.num_experts=4", "scene=glossy"]``."""
-    out: list[str] = []
-    for key, value in config.items():
-        if not isinstance(key, str) or not re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", key):
-            raise RequestInvalid(f"config.{prefix}{key}", "is not a plain config key")
-        dotted = f"{prefix}{key}"
-        if isinstance(value, dict) and value:
-            out.extend(config_to_overrides(value, dotted + "."))
-        else:
-            out.append(f"{dotted}={render_value(value, dotted)}")
-    return out
-
-
-# ---- checks ---------------------------------------------------------------------------------------
-
-
-def split_override(text: str, field: str = "overrides") -> tuple[str, str]:
-    if not isinstance(text, str):
-        raise RequestInvalid(field, "overrides are strings")
-    if len(text) > MAX_OVERRIDE_LEN:
-        raise RequestInvalid(field, f"override longer than {MAX_OVERRIDE_LEN} characters")
-    if text.strip().startswith("~"):
-        raise RequestInvalid(text.strip().lstrip("~").partition("=")[0], "deleting config keys is not allowed")
-    if "=" not in text:
-        raise RequestInvalid(field, f"{text[:80]!r} is not key=value")
-    key, _, value = text.partition("=")
-    key = key.strip()
-    if "/" in key:
-        raise RequestInvalid(key, "config group paths are not allowed")
-    if not _KEY.match(key):
-        raise RequestInvalid(key or field, "is not a valid config key")
-    return key.lstrip("+"), value
-
-
-def check_override(text: str) -> tuple[str, str]:
-    key, value = split_override(text)
-    for owned in SERVER_KEYS:
-        if key == owned or key.startswith(owned + "."):
-            hint = "; choose a dataset by name with scene=NAME or the dataset field" if owned == "scene.path" else ""
-            raise RequestInvalid(key, f"is set by the server, not by a request{hint}")
-    if key in SERVER_GROUPS:
-        raise RequestInvalid(key, "is set by the server, not by a request")
-    if "${" in value:
-        raise RequestInvalid(key, "interpolations (${...}) are not allowed in a request")
-    stripped = _unquote(value)
-    if "/" in stripped or "\\" in stripped or stripped.startswith("~"):
-        raise RequestInvalid(key, "path-like values are not allowed; datasets are referenced by name")
-    return key, value
-
-
-def _unquote(value: str) -> str:
-    """The string a (possibly quoted) override value stands for."""
-    v = value.strip()
-    if len(v) >= 2 and v[0] == v[-1] and v[0] in "'\"":
-        return re.sub(r"\\(.)", r"\1", v[1:-1])
-    return v
-
-
-def resolve_dataset(data_root: Path, name: str, field: str = "dataset") -> Path:
-    """``name`` -> the dataset folder under ``data_root``; 422 for anything escaping it."""
-    if not isinstance(name, str) or not name:
-        raise RequestInvalid(field, "must be a non-empty dataset name")
-    if name.startswith(("/", "\\", "~")) or re.match(r"^[A-Za-z]:", name):
-        raise RequestInvalid(field, "must be a name under the data root, not an absolute path")
-    parts = PurePosixPath(name.replace("\\", "/")).parts
-    if any(part == ".." for part in parts):
-        raise RequestInvalid(field, "must not contain '..'")
-    if not parts or not all(_DATASET_PART.match(part) for part in parts):
-        raise RequestInvalid(field, "dataset names are letters, digits, '.', '_', '-' (and '/' between folders)")
-    root = data_root.resolve()
-    target = (root / Path(*parts)).resolve()  # follows symlinks
-    if not target.is_relative_to(root) or target == root:
-        raise RequestInvalid(field, f"dataset {name!r} resolves outside the data root")
-    if not target.is_dir():
-        raise RequestInvalid(field, f"unknown dataset {name!r} (no such folder under the data root)")
-    if not (target / "transforms_train.json").is_file():
-        raise RequestInvalid(field, f"dataset {name!r} is not a Blender-format folder (no transforms_train.json)")
-    return target
-
-
-def reject_sweep_syntax(overrides: list[str]) -> None:
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    try:
-        parsed = OverridesParser.create().parse_overrides(overrides)
-    except Exception as exc:  # noqa: BLE001 - the parser names the bad token
-        raise RequestInvalid("overrides", str(exc).strip().splitlines()[0]) from None
-    for item in parsed:
-        if item.is_sweep_override():
-            raise RequestInvalid(item.get_key_element(), "is a sweep (several values); submit it to /sweeps")
-
-
-def normalise(overrides: list[str]) -> list[str]:
-    """One spelling per config: the last override of each key wins (as in Hydra), and keys are
-    sorted (Hydra applies config-group choices before values, whatever their order)."""
-    last: dict[str, str] = {}
-    for text in overrides:
-        key = text.partition("=")[0].strip()
-        last.pop(key, None)
-        last[key] = text.strip()
-    return [last[key] for key in sorted(last)]
-
-
-def fingerprint(kind: str, body: dict[str, Any]) -> str:
-    blob = json.dumps({"kind": kind, "body": body}, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()
-
 
 # ---- the planner ----------------------------------------------------------------------------------
 
@@ -297,7 +147,7 @@ class Planner:
         scene_names = {s["option"] for s in self.builtin_scenes()} | {"folder"}
         for text in raw:
             key, value = check_override(text)
-            bare = _unquote(value)
+            bare = unquote(value)
             if key == "scene" and bare not in scene_names:
                 # not a built-in scene: a dataset under the data root, or an unknown scene
                 if self._is_dataset_name(bare):

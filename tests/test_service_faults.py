@@ -202,7 +202,13 @@ def test_redis_restart_keeps_queued_jobs(stack, tmp_path):
         stack["env"]["MOENERF_RESULT_BACKEND"] = f"{redis_server.url}/1"
         _, base = api(stack)
         queued = [submit(base, [f"seed={i}", "fake.experts=1"])["id"] for i in range(2)]
-        time.sleep(2.0)  # published: the messages are in Redis now
+        import redis
+
+        broker = redis.Redis.from_url(f"{redis_server.url}/0")
+        deadline = time.monotonic() + 30
+        while broker.llen("moenerf.stages") < 2:  # published: both jobs' first stages are in Redis now
+            assert time.monotonic() < deadline, "the jobs were not published"
+            time.sleep(0.05)
         redis_server.stop()
         during = submit(base, ["seed=7", "fake.experts=1"])["id"]  # accepted while Redis is down
         assert get(base, during)["state"] == "queued"
@@ -244,10 +250,11 @@ def test_cancelling_a_running_job_stops_its_stage_and_the_graph(stack):
         time.sleep(0.05)
     r = httpx.post(f"{base}/jobs/{job['id']}/cancel", headers=HEADERS, timeout=30)
     assert r.status_code == 200 and r.json()["state"] == "cancelled"
-    time.sleep(4.0)  # a heartbeat (every lock TTL / 3 = 1 s) notices and interrupts the stage
-    stopped_at = checkpoint_step(stack["work"], key)
-    time.sleep(2.0)
-    assert checkpoint_step(stack["work"], key) == stopped_at < 60  # no longer training
+    deadline = time.monotonic() + 30
+    while "stopped, the job was cancelled" not in w.log_text():  # a heartbeat noticed and interrupted it
+        assert time.monotonic() < deadline, w.log_text()[-3000:]
+        time.sleep(0.1)
+    assert checkpoint_step(stack["work"], key) < 60  # stopped before the end
     done = get(base, job["id"])
     assert done["state"] == "cancelled" and done["reason"] == "cancelled by tester"
     assert {s["state"] for s in done["stages"][1:]} == {"cancelled"}
