@@ -35,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 TOKEN = "soak-token-0123456789abcdef"
+KILL_OVERRIDES = ["train.pretrain.steps=300", "train.pretrain.checkpoint_every=20"]
 H = {"Authorization": f"Bearer {TOKEN}"}
 
 
@@ -59,6 +60,7 @@ class Service:
         from service.testing import free_port, service_env
 
         self.args, self.folder = args, folder
+        folder.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         env = {"MOENERF_STATE_DIR": str(folder / "state"), "MOENERF_API_TOKENS": f"soak:{TOKEN}",
@@ -67,7 +69,12 @@ class Service:
         if args.mode == "stack":
             env.update({"MOENERF_BROKER_URL": f"{args.redis}/11", "MOENERF_RESULT_BACKEND": f"{args.redis}/12",
                         "MOENERF_DATABASE_URL": database_url, "MOENERF_WORKER_MAX_TASKS_PER_CHILD": "1",
-                        "MOENERF_UNACKED_RESTORE_INTERVAL": "2", "MOENERF_VISIBILITY_TIMEOUT": "3600"})
+                        "MOENERF_UNACKED_RESTORE_INTERVAL": "2",
+                        # how soon Redis hands a killed worker's stage to another: short for the soak; a
+                        # duplicate delivery of a longer stage meets its live lease and backs off
+                        "MOENERF_VISIBILITY_TIMEOUT": str(args.visibility_timeout)})
+        if args.fake:  # the script's own check: sleeping stages, no torch
+            env.update({"MOENERF_STAGE_RUNNER": "service.testing:fake_run_stage", "MOENERF_TRACKING_ENABLED": "false"})
         self.env = service_env(env)
         self.api = None
         self.workers: list = []
@@ -75,21 +82,24 @@ class Service:
     def start(self) -> None:
         from service.testing import start_api, start_worker
 
-        self.api = start_api(self.env, self.port, self.folder, f"api-{time.monotonic_ns()}")
+        if self.api is None or not self.api.alive():
+            self.api = start_api(self.env, self.port, self.folder, f"api-{time.monotonic_ns()}",
+                                 factory="service.testing:fake_app" if self.args.fake else None)
         if self.args.mode == "stack":
             while len([w for w in self.workers if w.alive()]) < self.args.workers:
                 self.workers.append(start_worker(self.env, f"w{len(self.workers)}", self.folder,
                                                  concurrency=self.args.concurrency))
 
     def stop(self) -> None:
-        for proc in [self.api, *self.workers]:
+        for proc in [self.api, *self.workers]:  # every worker ever started: killed ones are no-ops
             if proc is not None:
                 proc.stop()
 
     def submit(self, seed: int, extra: list[str] = ()) -> str:
         import httpx
 
-        body = {"overrides": [f"experiment={self.args.preset}", f"seed={seed}", *self.args.overrides, *extra]}
+        preset = [] if self.args.fake else [f"experiment={self.args.preset}"]
+        body = {"overrides": [*preset, f"seed={seed}", *self.args.overrides, *extra]}
         r = httpx.post(f"{self.base}/jobs", json=body, headers=H, timeout=60)
         r.raise_for_status()
         return r.json()["id"]
@@ -140,7 +150,8 @@ def checkpointed_stage(svc: Service, job_id: str, timeout: float) -> str:
         job = svc.job(job_id)
         for stage in job["stages"]:
             if stage["state"] == "running" and stage["kind"] in ("pretrain", "finetune", "extended"):
-                if any((work / "stages").glob(f"*/{stage['key'][:16]}*/checkpoint.pt")):
+                if any((work / "stages").glob(f"*/{stage['key'][:16]}*/checkpoint.pt")) or \
+                        (work / "fake-stages" / stage["key"][:16] / "checkpoint.json").is_file():
                     return stage["name"]
         time.sleep(0.2)
     raise SystemExit(f"WATCHDOG: no checkpointed running stage in job {job_id} within {timeout:.0f} s")
@@ -165,7 +176,7 @@ def kill_rounds(svc: Service, rounds: int, timeout: float) -> list[str]:
             svc.api.kill()
         t_kill = time.monotonic()
         if target == "api" or svc.args.mode == "stack":
-            svc.start()  # what the docs say: start the API (stack: and the worker) again
+            svc.start()  # what the docs say: start what died again (the API; in stack mode the workers)
         job = wait_done(svc, job_id, timeout)
         stage = next(s for s in job["stages"] if s["name"] == name)
         training = stage.get("training") or {}
@@ -190,13 +201,19 @@ def main() -> int:
     p.add_argument("--kill-rounds", type=int, default=10)
     p.add_argument("--preset", default="tiny")
     p.add_argument("--overrides", nargs="*", default=[])
-    p.add_argument("--kill-overrides", nargs="*", default=["train.pretrain.steps=300", "train.pretrain.checkpoint_every=20"],
+    p.add_argument("--kill-overrides", nargs="*", default=KILL_OVERRIDES,
                    help="added to the kill rounds' jobs so that a kill lands mid-stage")
+    p.add_argument("--fake", action="store_true", help="sleeping fake stages (checks this script, measures nothing)")
     p.add_argument("--tracking", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--skip-serial", action="store_true")
     p.add_argument("--job-timeout", type=float, default=900.0)
+    p.add_argument("--visibility-timeout", type=int, default=60, help="stack mode: Redis redelivery delay (s)")
     p.add_argument("--redis", default=os.environ.get("MOENERF_TEST_REDIS", "redis://127.0.0.1:6379"))
     args = p.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit("terminated"))  # run the cleanups under `timeout`
+    if args.fake and args.kill_overrides == KILL_OVERRIDES:
+        args.kill_overrides = ["fake.steps=40", "fake.step_seconds=0.1"]
+        args.overrides = args.overrides or ["fake.experts=2", "fake.steps=4", "fake.step_seconds=0.1"]
 
     import contextlib
 

@@ -14,10 +14,13 @@ import contextlib
 import importlib
 import json
 import logging
+import os
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 from service.settings import Settings
@@ -49,6 +52,34 @@ def one_line(exc: BaseException) -> str:
 
 def _json_safe(value: Any) -> Any:
     return json.loads(json.dumps(value, default=str))
+
+
+def process_alive(pid: int) -> bool:
+    """True when ``pid`` is a live process that runs stages on this host (a stage process or a
+    Celery worker; not a zombie, not a reused pid)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        if stat.rsplit(")", 1)[1].split()[0] == "Z":
+            return False
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+        return b"service.stage_process" in cmdline or b"celery" in cmdline
+    except OSError:
+        return True  # no /proc (not Linux): trust kill(0)
+
+
+def holder_alive(owner: str) -> bool | None:
+    """Whether the lease owner ``host:pid:nonce`` is alive; None when it runs on another host."""
+    host, _, rest = owner.partition(":")
+    if host != socket.gethostname():
+        return None
+    pid = rest.partition(":")[0]
+    return process_alive(int(pid)) if pid.isdigit() else None
 
 
 # ---- secrets out of logs ----------------------------------------------------------------------
@@ -180,7 +211,13 @@ def execute_stage(js: JobStore, settings: Settings, job_id: str, name: str, roun
 
     key = stage_row.key
     if not js.acquire_lock(key, owner, settings.stage_lock_ttl):
-        return {"stage": name, "action": "wait", "wait": True}
+        held = js.lock_owner(key)
+        # a holder on this host whose process is gone (SIGKILL, OOM): its lease is void now,
+        # not when it expires -- the stage resumes from its checkpoint at once
+        if not (held and holder_alive(held[0]) is False and js.break_lock(key, held[0])
+                and js.acquire_lock(key, owner, settings.stage_lock_ttl)):
+            return {"stage": name, "action": "wait", "wait": True}
+        log.info("stage %s: the lease of %s (gone) was broken", name, held[0])
     try:
         decision: StartDecision = js.start_stage(job_id, name, round_, settings.stage_max_attempts)
         if decision.action == "give_up":

@@ -30,14 +30,13 @@ import contextlib
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
+from service.execution import holder_alive
 from service.results import collect_results
 from service.settings import Settings
 from service.stage_process import EXIT_WAIT
@@ -53,33 +52,6 @@ class Child:
     task: str  # a stage name, or "close"
     key: str | None
     started: float = field(default_factory=time.monotonic)
-
-
-def process_alive(pid: int) -> bool:
-    """True when ``pid`` is a live stage process on this host (not a zombie, not a reused pid)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-        if stat.rsplit(")", 1)[1].split()[0] == "Z":
-            return False
-        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
-        return b"service.stage_process" in cmdline
-    except OSError:
-        return True  # no /proc (not Linux): trust kill(0)
-
-
-def holder_alive(owner: str) -> bool | None:
-    """Whether the lease owner ``host:pid:nonce`` is alive; None when it runs on another host."""
-    host, _, rest = owner.partition(":")
-    if host != socket.gethostname():
-        return None
-    pid = rest.partition(":")[0]
-    return process_alive(int(pid)) if pid.isdigit() else None
 
 
 class LocalExecutor:
