@@ -348,3 +348,18 @@ def test_a_job_committed_by_a_crashed_api_is_published_by_the_next(settings, dis
     assert loop.run_once() == 1
     assert dispatcher.dispatched[0][0] == sub.job_ids[0]
     assert loop.run_once() == 0
+
+
+def test_cancelling_a_sweep_cancels_its_active_jobs_and_ends_their_runs(client, dispatcher):
+    sweep = client.post("/sweeps", json={"grid": {"seed": [1, 2, 3]}}, headers=auth(ALICE)).json()
+    first = sweep["jobs"][0]["id"]
+    assert client.post(f"/jobs/{first}/cancel", headers=auth(ALICE)).status_code == 200  # one ended already
+    assert client.post(f"/sweeps/{sweep['id']}/cancel", headers=auth(BOB)).status_code == 404
+    r = client.post(f"/sweeps/{sweep['id']}/cancel", headers=auth(ALICE))
+    assert r.status_code == 200 and r.json()["state"] == "cancelled"
+    jobs = [client.get(f"/jobs/{j['id']}", headers=auth(ALICE)).json() for j in sweep["jobs"]]
+    assert [j["state"] for j in jobs] == ["cancelled"] * 3
+    assert jobs[1]["reason"] == "sweep cancelled by alice" and jobs[0]["reason"] == "cancelled by alice"
+    assert sorted(dispatcher.closed) == sorted(j["id"] for j in jobs)  # each job's MLflow runs get ended
+    again = client.post(f"/sweeps/{sweep['id']}/cancel", headers=auth(ALICE))
+    assert again.status_code == 409 and again.json() == {"detail": "every job of the sweep has already ended"}
