@@ -39,16 +39,18 @@ KILL_OVERRIDES = ["train.pretrain.steps=300", "train.pretrain.checkpoint_every=2
 H = {"Authorization": f"Bearer {TOKEN}"}
 
 
-def stage_processes(marker: str) -> dict[int, str]:
-    """pid -> command line of live processes whose command line contains ``marker``."""
+def stage_processes(marker: str, root: Path) -> dict[int, str]:
+    """pid -> command line of live processes of this soak (state folder under ``root``) whose
+    command line contains ``marker``."""
     out = {}
     for cmd in Path("/proc").glob("[0-9]*/cmdline"):
         try:
             text = cmd.read_bytes().replace(b"\0", b" ").decode(errors="replace")
             state = (cmd.parent / "stat").read_text().rsplit(")", 1)[1].split()[0]
+            ours = f"MOENERF_STATE_DIR={root}".encode() in (cmd.parent / "environ").read_bytes()
         except OSError:
             continue
-        if marker in text and state != "Z" and int(cmd.parent.name) != os.getpid():
+        if marker in text and state != "Z" and ours:
             out[int(cmd.parent.name)] = text
     return out
 
@@ -165,7 +167,7 @@ def kill_rounds(svc: Service, rounds: int, timeout: float) -> list[str]:
         target = "stage" if i % 2 == 0 else "api"
         if target == "stage":
             marker = "service.stage_process" if svc.args.mode == "embedded" else "celery"
-            pids = [p for p, cmd in stage_processes(marker).items() if svc.args.mode == "stack" or job_id in cmd]
+            pids = [p for p, cmd in stage_processes(marker, svc.folder).items() if job_id in cmd]
             if svc.args.mode == "stack":  # the whole worker: its pool child dies with it
                 for w in svc.workers:
                     w.kill()
@@ -244,7 +246,7 @@ def main() -> int:
                     kill_rounds(svc, args.kill_rounds, args.job_timeout)
             finally:
                 svc.stop()
-            left = stage_processes("service.stage_process")
+            left = stage_processes("service.stage_process", root)
             if left and args.mode == "embedded":
                 print(f"FAIL: stage processes left behind: {sorted(left)}")
                 return 1

@@ -84,10 +84,6 @@ class LocalExecutor:
     def wake(self) -> None:
         self._wake.set()
 
-    def revoke(self, task_ids: object) -> None:
-        """Cancellation needs nothing here: a running stage's heartbeat sees its job cancelled."""
-        self._wake.set()
-
     def stop(self, grace: float = 30.0) -> None:
         """Stop starting stages; SIGTERM the running ones (their MLflow runs end KILLED, their
         checkpoints stay: the next API resumes them), SIGKILL what is left after ``grace``."""
@@ -153,6 +149,7 @@ class LocalExecutor:
 
     def _spawn(self, job_id: str, task: str, key: str | None, args: list[str]) -> None:
         cmd = [sys.executable, "-m", "service.stage_process", *args]
+        # fork + exec in C (no preexec_fn): no Python code, lock or connection of the API runs in the child
         with open(self._log_path, "ab") as out:
             proc = subprocess.Popen(cmd, env=self._env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     start_new_session=True, close_fds=True)

@@ -26,16 +26,17 @@ TOKEN = "embedded-token-0123456789"
 HEADERS = {"Authorization": f"Bearer {TOKEN}"}
 
 
-def stage_processes() -> dict[int, str]:
-    """pid -> command line of every live ``service.stage_process`` on this machine."""
+def stage_processes(state: Path) -> dict[int, str]:
+    """pid -> command line of every live ``service.stage_process`` of the state folder ``state``."""
     out = {}
     for cmd in Path("/proc").glob("[0-9]*/cmdline"):
         try:
             text = cmd.read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            state = (cmd.parent / "stat").read_text().rsplit(")", 1)[1].split()[0]
+            stat = (cmd.parent / "stat").read_text().rsplit(")", 1)[1].split()[0]
+            ours = f"MOENERF_STATE_DIR={state}".encode() in (cmd.parent / "environ").read_bytes()
         except OSError:
             continue
-        if "service.stage_process" in text and state != "Z":
+        if "service.stage_process" in text and stat != "Z" and ours:
             out[int(cmd.parent.name)] = text
     return out
 
@@ -70,20 +71,20 @@ def embedded(tmp_path):
     })
     port = free_port()
     procs = []
-    before = set(stage_processes())
+    state = tmp_path / "state"
 
     def start(name):
         api = start_fake_api(env, port, tmp_path, name)
         procs.append(api)
         return api
 
-    yield start, f"http://127.0.0.1:{port}", tmp_path / "state"
+    yield start, f"http://127.0.0.1:{port}", state
     for proc in procs:
         proc.stop()
-    for pid in set(stage_processes()) - before:  # none should be left; do not leak them if one is
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-            raise AssertionError(f"stage process {pid} outlived the test")
+    left = stage_processes(state)
+    for pid in left:  # do not leak them, then fail: none should be left
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"stage processes outlived the test: {left}"
 
 
 def test_concurrent_jobs_all_succeed_and_a_killed_stage_process_resumes_at_once(embedded):
@@ -97,7 +98,7 @@ def test_concurrent_jobs_all_succeed_and_a_killed_stage_process_resumes_at_once(
                       json={"overrides": ["fake.experts=1", "fake.steps=40", "fake.step_seconds=0.1", "seed=99"]}).json()
     key = next(s["key"] for s in slow["stages"] if s["name"] == "pretrain/expert0")
     wait_checkpoint(state / "work" / "fake-stages" / key[:16] / "checkpoint.json", 3, state / "worker.log")
-    victim = [pid for pid, cmd in stage_processes().items() if slow["id"] in cmd and "pretrain/expert0" in cmd]
+    victim = [pid for pid, cmd in stage_processes(state).items() if slow["id"] in cmd and "pretrain/expert0" in cmd]
     assert len(victim) == 1
     killed_at = time.monotonic()
     os.kill(victim[0], signal.SIGKILL)
@@ -120,7 +121,7 @@ def test_a_killed_api_leaves_its_stage_running_and_the_next_api_carries_on(embed
     key = next(s["key"] for s in job["stages"] if s["name"] == "pretrain/expert0")
     ckpt = state / "work" / "fake-stages" / key[:16] / "checkpoint.json"
     wait_checkpoint(ckpt, 3, state / "worker.log")
-    running = [pid for pid, cmd in stage_processes().items() if job["id"] in cmd]
+    running = [pid for pid, cmd in stage_processes(state).items() if job["id"] in cmd]
     assert len(running) == 1
     api.kill()  # SIGKILL to the API alone: its stage process is in a session of its own
     # the stage goes on after its API died (a positive signal: its checkpoint advances)
@@ -145,7 +146,7 @@ def test_cancel_interrupts_the_running_stage(embedded):
     r = httpx.post(f"{base}/jobs/{job['id']}/cancel", headers=HEADERS, timeout=30)
     assert r.status_code == 200 and r.json()["state"] == "cancelled"
     deadline = time.monotonic() + 30
-    while any(job["id"] in cmd for cmd in stage_processes().values()):
+    while any(job["id"] in cmd for cmd in stage_processes(state).values()):
         assert time.monotonic() < deadline, "the cancelled stage kept running"
         time.sleep(0.1)
     runs = [e for e in read_executions(state / "work") if e["key"] == key]
