@@ -147,7 +147,12 @@ def test_a_tiny_pipeline_survives_a_killed_worker_and_links_to_mlflow(stack):
     assert mlflow["parent_url"] == f"{UI}/#/experiments/{mlflow['experiment_id']}/runs/{mlflow['parent_run_id']}"
     assert done["links"]["mlflow"] == mlflow["parent_url"]
     client = MlflowClient(tracking_uri=stack["mlflow_db"])
-    assert client.get_run(mlflow["parent_run_id"]).info.status == "FINISHED"
+    deadline = time.monotonic() + 60  # the worker closes the run right after it marks the job succeeded
+    while client.get_run(mlflow["parent_run_id"]).info.status == "RUNNING" and time.monotonic() < deadline:
+        time.sleep(0.5)
+    parent = client.get_run(mlflow["parent_run_id"])
+    assert parent.info.status == "FINISHED"
+    assert any(k.startswith("psnr/") for k in parent.data.metrics)  # the CLI's record: the report's metrics
     for s in done["stages"]:
         assert s["mlflow_url"] == f"{UI}/#/experiments/{mlflow['experiment_id']}/runs/{s['mlflow_run_id']}", s
         run = client.get_run(s["mlflow_run_id"])
