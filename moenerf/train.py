@@ -9,7 +9,6 @@ field's schedule changes its parameters, and refreshes an occupancy grid from
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass, field as dc_field
 from pathlib import Path
@@ -19,43 +18,16 @@ import torch
 from tqdm.auto import tqdm
 
 from moenerf.cameras import ray_aabb_intersect
+from moenerf.config import TrainConfig  # noqa: F401  (defined in the torch-free moenerf.config; importable from here)
 from moenerf.data.scene import Scene
 from moenerf.fields.base import Field
 from moenerf.fields.checkpoint import field_from_record, field_record
+from moenerf.losses import photometric_loss
+from moenerf.metrics.image import psnr_from_mse
 from moenerf.occupancy import OccupancyGrid
 from moenerf.render import RenderSettings, render_rays, step_from_voxels
 
 CHECKPOINT_NAME = "checkpoint.pt"
-
-
-@dataclass
-class TrainConfig:
-    """steps: optimisation steps; batch_rays: rays per step; lr_decay: the factor every group's
-    learning rate is multiplied by over the whole run (exponential); step_ratio: sample step in
-    voxels of the field's finest grid; skip_threshold: see RenderSettings; occupancy_every /
-    occupancy_start: refresh period / first refresh of the empty-space grid (0 disables);
-    checkpoint_every: period of resumable checkpoints (0: only at the end); max_seconds: stop
-    early after this much training time (0: no limit); opacity_entropy_weight: weight of the
-    binary entropy of each ray's opacity (DVGO's ``weight_entropy_last``), which drives the
-    density of empty space towards zero so the occupancy grid can skip it."""
-
-    steps: int = 2000
-    batch_rays: int = 1024
-    lr_decay: float = 0.1
-    step_ratio: float = 0.5
-    skip_threshold: float = 1e-4
-    occupancy_resolution: int = 64
-    occupancy_every: int = 200
-    occupancy_start: int = 200
-    jitter: bool = True
-    carve: bool = True
-    carve_threshold: float = 0.02
-    opacity_entropy_weight: float = 1e-3
-    checkpoint_every: int = 1000
-    log_every: int = 50
-    seed: int = 0
-    progress: bool = True
-    max_seconds: float = 0.0
 
 
 @dataclass
@@ -181,7 +153,7 @@ def train_field(
             idx = torch.randint(0, origins.shape[0], (cfg.batch_rays,), generator=generator).to(device)
             jitter = torch.rand(cfg.batch_rays, generator=generator).to(device) if cfg.jitter else None
             out = render_rays(field, origins[idx], dirs[idx], settings, occupancy, jitter)
-            mse = torch.mean((out.rgb - target[idx]) ** 2)
+            mse = photometric_loss(out.rgb, target[idx])
             losses, stats = field.collect_reports()
             losses.update(field.regularization())
             if cfg.opacity_entropy_weight > 0:
@@ -198,7 +170,7 @@ def train_field(
 
             if step % cfg.log_every == 0 or step == cfg.steps:
                 now = time.perf_counter()
-                psnr = -10.0 * math.log10(max(float(mse.detach()), 1e-10))
+                psnr = psnr_from_mse(float(mse.detach()))
                 record = {
                     "step": step,
                     "loss": float(loss.detach()),

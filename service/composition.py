@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 _BASES_SIZE = 32
+_FALLBACK_LOCK = threading.Lock()
 
 
 class Composer:
@@ -70,6 +71,10 @@ class Composer:
         from pipelines.config import validate
 
         choice, values = self.split(overrides)
+        import pipelines.config.compose as pcc
+
+        if hasattr(pcc, "force_free_form"):  # free-form mappings take new keys, as compose_config allows
+            values = pcc.force_free_form(values)
         parsed = OverridesParser.create().parse_overrides(values)
         if any(o.is_sweep_override() or o.package is not None or o.is_delete() for o in parsed):
             return None
@@ -99,7 +104,10 @@ class Composer:
         from hydra import compose, initialize_config_dir
         from hydra.core.global_hydra import GlobalHydra
 
-        lock = getattr(pc, "_COMPOSE_LOCK", None) or self._lock  # GlobalHydra is process-wide
+        # GlobalHydra is process-wide: share the pipelines' composition lock
+        import pipelines.config.compose as pcc
+
+        lock = getattr(pcc, "_COMPOSE_LOCK", None) or getattr(pc, "_COMPOSE_LOCK", None) or _FALLBACK_LOCK
         with lock:
             gh = GlobalHydra.instance()
             previous = gh.hydra if gh.is_initialized() else None

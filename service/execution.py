@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from moenerf.text import exception_line
 from service.settings import Settings
 from service.store import JobStore, StartDecision
 
@@ -43,11 +44,6 @@ def load_runner(settings: Settings) -> StageRunner:
     from pipelines.stages import run_stage  # lazy: torch loads in the stage's process only
 
     return run_stage
-
-
-def one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0] if text else ''}"[:1000]
 
 
 def _json_safe(value: Any) -> Any:
@@ -237,7 +233,7 @@ def execute_stage(js: JobStore, settings: Settings, job_id: str, name: str, roun
                 try:
                     outputs = runner(decision.spec, decision.inputs, str(settings.work_root), tracking())
                 except Exception as exc:
-                    reason = one_line(exc)
+                    reason = exception_line(exc)
                     log.error("stage %s failed: %s", name, reason)
                     js.fail_stage(job_id, name, reason)
                     raise StageFailed(f"stage {name} failed: {reason}") from None

@@ -29,7 +29,8 @@ from celery import Celery, signals
 from celery.exceptions import Ignore
 from kombu import Queue
 
-from service.execution import RedactSecrets, StageRunner, execute_stage, load_runner, one_line
+from moenerf.text import exception_line
+from service.execution import RedactSecrets, StageRunner, execute_stage, load_runner
 from service.orchestrate import BARRIER, CLOSE, FINALIZE, ON_ERROR, RUN_STAGE
 from service.results import collect_results
 from service.settings import CONTROL_QUEUE, STAGE_QUEUE, Settings, load_settings
@@ -208,7 +209,7 @@ def on_job_error(request: Any, exc: Any, traceback: Any, job_id: str | None = No
     if job_id is None:
         return
     js = store()
-    reason = exc if isinstance(exc, str) else one_line(exc) if isinstance(exc, BaseException) else str(exc)
+    reason = exc if isinstance(exc, str) else exception_line(exc) if isinstance(exc, BaseException) else str(exc)
     if js.fail_job(job_id, reason):
         log.warning("job %s failed: %s", job_id, reason)
     _close_quietly(job_id)
