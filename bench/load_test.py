@@ -1,6 +1,6 @@
 """Load test of the submit path: concurrent clients POST /jobs on loopback.
 
-Starts the API in its own process (uvicorn, SQLite job store and embedded SQLite broker in a
+Starts the API in its own process (uvicorn, SQLite job store, embedded mode with no stage processes, in a
 temporary folder, no worker: jobs are stored and published, not run) unless ``--url`` points
 at a running one, then runs ``--clients`` concurrent clients from this process until
 ``--requests`` submissions are done or ``--time-limit`` seconds have passed.  Each
@@ -226,7 +226,7 @@ def main() -> int:
     exactly_one = (len(unique_ids) == len(ids) and res["mismatched"] == 0
                    and (args.url is not None or sorted(res["listed"]) == sorted(unique_ids)))
     print(f"load test: {args.clients} concurrent clients, planner={args.planner}, {args.distinct} distinct configs, "
-          f"broker={'redis' if args.redis else 'embedded sqlite'}, store={'postgresql' if args.database_url else 'sqlite'}")
+          f"broker={'redis' if args.redis else 'none (embedded mode)'}, store={'postgresql' if args.database_url else 'sqlite'}")
     print(f"  submissions accepted : {len(first)} in {res['wall']:.1f} s ({len(first) / res['wall']:.1f}/s), "
           f"errors: {res['errors'] or 'none'}; resent after a dropped connection: {res['transport_retries']}")
     print(f"  submit latency       : p50 {percentile(first, 50) * 1000:.0f} ms, p99 {percentile(first, 99) * 1000:.0f} ms, "
