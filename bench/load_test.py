@@ -1,7 +1,7 @@
 """Load test of the submit path: concurrent clients POST /jobs on loopback.
 
-Starts the API in its own process (uvicorn, SQLite job store, embedded mode with no stage processes, in a
-temporary folder, no worker: jobs are stored and published, not run) unless ``--url`` points
+Starts the API in its own process (uvicorn, SQLite job store in a temporary folder, embedded
+mode without stage processes: jobs are stored, not run) unless ``--url`` points
 at a running one, then runs ``--clients`` concurrent clients from this process until
 ``--requests`` submissions are done or ``--time-limit`` seconds have passed.  Each
 submission carries its own Idempotency-Key; ``--retry-share`` of them are sent a second time
