@@ -58,7 +58,8 @@ def _parse_sets(items: list[str] | None, option: str = "--set", known: list[str]
 
 # options that set a core config field: dest -> (config class name, field)
 TRAIN_OPTIONS = {"steps": "steps", "batch_rays": "batch_rays", "seed": "seed", "max_seconds": "max_seconds",
-                 "checkpoint_every": "checkpoint_every"}
+                 "checkpoint_every": "checkpoint_every", "checkpoint_seconds": "checkpoint_seconds",
+                 "on_nonfinite": "nonfinite"}
 EVAL_OPTIONS = {"eval_max_images": "max_images", "lpips_weights": "lpips_weights"}
 MOE_OPTIONS = {"top_k": "top_k", "ensemble": "ensemble", "lambda_aux": "lambda_aux"}
 
@@ -139,10 +140,13 @@ def _check_device(device: str) -> None:
         raise CLIError("--device", f"{device!r}: no CUDA device is available here")
 
 
-def _load_scene(data: str, background: str, downscale: int, format: str | None = None, ndc: bool | None = None):
-    from moenerf.data.formats import load_scene
+def _load_scene(data: str, background: str, downscale: int, mixed_images: str = "refuse", format: str | None = None,
+                ndc: bool | None = None):
+    from moenerf.data.formats import detect_format, load_scene
 
-    return load_scene(data, format=format, background=background, downscale=downscale, ndc=ndc)
+    fmt = format or detect_format(data)
+    extra = {"mixed_images": mixed_images} if fmt == "blender" else {}  # the Blender reader's image check
+    return load_scene(data, format=fmt, background=background, downscale=downscale, ndc=ndc, **extra)
 
 
 def cmd_simulate(args) -> int:
@@ -191,7 +195,8 @@ def _prepare_fit(args):
         _check_moe_specs(moe_cfg)
         if args.set:
             raise CLIError("--set", "sets an expert's constructor; a mixture's experts come from --moe (use --moe-set)")
-        scene = _load_scene(args.data, args.background, args.downscale, args.format, False if args.no_ndc else None)
+        scene = _load_scene(args.data, args.background, args.downscale, args.mixed_images, args.format,
+                            False if args.no_ndc else None)
         field, what = _build_moe(args, scene, moe_cfg)
     else:
         for flag, value in (("--moe-set", args.moe_set), ("--top-k", args.top_k), ("--lambda-aux", args.lambda_aux),
@@ -199,7 +204,8 @@ def _prepare_fit(args):
             if value is not None:
                 raise CLIError(flag, "applies to a mixture: give the experts' runs with --moe")
         kwargs = _expert_kwargs(args)
-        scene = _load_scene(args.data, args.background, args.downscale, args.format, False if args.no_ndc else None)
+        scene = _load_scene(args.data, args.background, args.downscale, args.mixed_images, args.format,
+                            False if args.no_ndc else None)
         from moenerf.fields import build_field
 
         try:
@@ -224,18 +230,35 @@ def cmd_fit(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     run_config = {"data": str(Path(args.data)), "background": args.background, "downscale": args.downscale,
-                  "format": scene.meta.get("source"), "ndc": ndc, **what, "train": config_dict(train_cfg), "eval": vars(eval_cfg)}
+                  "mixed_images": args.mixed_images, "format": scene.meta.get("source"), "ndc": ndc,
+                  **what, "train": config_dict(train_cfg), "eval": vars(eval_cfg)}
+    _claim_run_folder(out, run_config, args.force_new)
     (out / RUN_CONFIG).write_text(json.dumps(run_config, indent=2))
     result = train_field(field, scene, train_cfg, out_dir=out)
     occupancy = result.occupancy.state_dict() if result.occupancy is not None else None
     save_checkpoint(out / FIELD_CHECKPOINT, result.field, train_step=result.final_step, occupancy=occupancy)
     training = {"start_step": result.start_step, "steps_run": result.steps_run, "final_step": result.final_step,
-                "train_seconds": result.total_seconds, "history": result.history}
+                "train_seconds": result.total_seconds, "skipped_steps": result.skipped_steps, "history": result.history}
     results = evaluate_field(result.field, scene, eval_cfg, out, extra={"config": run_config, "training": training},
                              occupancy=occupancy)
     print(format_table([summary_row(results, args.moe and "moe" or args.expert)]))
     print(f"renders: {out / 'renders'}   results: {out / 'results.json'}")
     return 0
+
+
+def _claim_run_folder(out: Path, run_config: dict, force_new: bool) -> None:
+    """Refuse a run folder made by another command (naming the differing keys); with
+    ``--force-new`` discard its checkpoint, field and results instead (so the folder never
+    shows one run's results under another's config) and train from step 0."""
+    from moenerf.evaluate import RESULTS_NAME
+    from moenerf.runfolder import check_same_run
+    from moenerf.train import CHECKPOINT_NAME
+
+    if force_new:
+        for name in (CHECKPOINT_NAME, FIELD_CHECKPOINT, RESULTS_NAME):
+            (out / name).unlink(missing_ok=True)
+        return
+    check_same_run(out / RUN_CONFIG, run_config)
 
 
 def cmd_evaluate(args) -> int:
@@ -251,7 +274,7 @@ def cmd_evaluate(args) -> int:
     eval_cfg = _core_config(EvalConfig, args, EVAL_OPTIONS, "--eval-set", base=run_config.get("eval", {}))
     field, extra = load_checkpoint(run / FIELD_CHECKPOINT, args.device)
     scene = _load_scene(args.data or run_config["data"], run_config["background"], run_config["downscale"],
-                        run_config.get("format"), run_config.get("ndc"))
+                        run_config.get("mixed_images", "refuse"), run_config.get("format"), run_config.get("ndc"))
     previous = json.loads((run / "results.json").read_text()) if (run / "results.json").is_file() else {}
     results = evaluate_field(field, scene, eval_cfg, run, extra={"config": run_config, "training": previous.get("training")},
                              occupancy=extra.get("occupancy"))
@@ -413,9 +436,16 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, help=_core_help("TrainConfig", "seed"))
     f.add_argument("--max-seconds", type=float, metavar="S", help=_core_help("TrainConfig", "max_seconds"))
     f.add_argument("--checkpoint-every", type=int, metavar="N", help=_core_help("TrainConfig", "checkpoint_every"))
+    f.add_argument("--checkpoint-seconds", type=float, metavar="S", help=_core_help("TrainConfig", "checkpoint_seconds"))
+    f.add_argument("--on-nonfinite", choices=["stop", "skip"], help=_core_help("TrainConfig", "nonfinite"))
+    f.add_argument("--force-new", action="store_true",
+                   help="start over in an --out folder made by another command: its checkpoint, field and results are discarded")
     f.add_argument("--train-set", action="append", metavar="KEY=VALUE", help="any TrainConfig field (repeatable; see --help-set)")
     f.add_argument("--background", default="white", choices=["white", "black"], help="background the images are composited on")
     f.add_argument("--downscale", type=_int_at_least(1), default=1, help="load the images downscaled by this factor")
+    f.add_argument("--mixed-images", choices=["refuse", "allow"], default="refuse",
+                   help="images of one dataset in different channels/bit depths: refuse (default) or read "
+                        "each by its own channels (no alpha: opaque)")
     common(f)
     f.set_defaults(func=cmd_fit)
 

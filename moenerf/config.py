@@ -176,10 +176,16 @@ class TrainConfig:
     learning rate is multiplied by over the whole run (exponential); step_ratio: sample step in
     voxels of the field's finest grid; skip_threshold: see RenderSettings; occupancy_every /
     occupancy_start: refresh period / first refresh of the empty-space grid (0 disables);
-    checkpoint_every: period of resumable checkpoints (0: only at the end); max_seconds: stop
-    early after this much training time (0: no limit); opacity_entropy_weight: weight of the
-    binary entropy of each ray's opacity (DVGO's ``weight_entropy_last``), which drives the
-    density of empty space towards zero so the occupancy grid can skip it."""
+    checkpoint_every: period of resumable checkpoints in steps (0: none by step count);
+    checkpoint_seconds: also one whenever this much training time passed since the last (0: off);
+    checkpoint_fraction: also one every this fraction of ``steps`` (0: off) -- with the defaults
+    a run killed at any point past its first tenth or first minute leaves a checkpoint to resume;
+    max_seconds: stop early after this much training time (0: no limit); nonfinite: what a
+    non-finite loss or gradient does, "stop" (raise ``moenerf.guards.NonFiniteError`` naming the
+    step, the loss terms and the tensor) or "skip" (drop that step's update, count it in
+    ``TrainResult.skipped_steps``, go on); opacity_entropy_weight: weight of the binary entropy
+    of each ray's opacity (DVGO's ``weight_entropy_last``), which drives the density of empty
+    space towards zero so the occupancy grid can skip it."""
 
     steps: int = option(2000, ge=1, doc="optimisation steps")
     batch_rays: int = option(1024, ge=1, doc="rays per step")
@@ -193,7 +199,11 @@ class TrainConfig:
     carve: bool = option(True, doc="carve the empty-space grid from the training views' alpha")
     carve_threshold: float = option(0.02, ge=0, le=1, doc="alpha at or below which a pixel carves space")
     opacity_entropy_weight: float = option(1e-3, ge=0, doc="weight of the ray-opacity entropy loss")
-    checkpoint_every: int = option(1000, ge=0, doc="steps between resumable checkpoints (0: only at the end)")
+    checkpoint_every: int = option(1000, ge=0, doc="steps between resumable checkpoints (0: none by step count)")
+    checkpoint_seconds: float = option(60.0, ge=0, doc="training seconds between resumable checkpoints (0: none by time)")
+    checkpoint_fraction: float = option(0.1, ge=0, le=1, doc="a resumable checkpoint every this fraction of the steps (0: none)")
+    nonfinite: str = option("stop", choices=("stop", "skip"),
+                            doc="a NaN/inf loss or gradient: stop training, or skip that step's update (counted)")
     log_every: int = option(50, ge=1, doc="steps between logged records")
     seed: int = option(0, ge=0, doc="seed of the ray sampler and the initialisation")
     progress: bool = option(True, runtime="progress", doc="show a progress bar")

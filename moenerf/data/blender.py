@@ -41,6 +41,7 @@ from moenerf.data.compositing import BACKGROUNDS, check_background, check_downsc
 from moenerf.data.compositing import to_rgba as _to_rgba
 from moenerf.data.errors import DatasetError  # noqa: F401  (re-exported: callers catch it from here)
 from moenerf.data.errors import fail as _fail
+from moenerf.data.image_formats import check_image_formats
 from moenerf.data.images import ImageReadError, read_image
 from moenerf.data.poses import aabb_from_cameras, check_pose
 from moenerf.data.scene import Scene, Split
@@ -172,6 +173,7 @@ def load_blender(
     splits: Sequence[str] = ("train", "val", "test"),
     near: float | None = None,
     far: float | None = None,
+    mixed_images: str = "refuse",
 ) -> Scene:
     """Load a Blender-format folder into a :class:`Scene` (images composited on ``background``).
 
@@ -238,6 +240,8 @@ def load_blender(
         "aabb_source": aabb_source,
         "missing_splits": missing,
         "json": {name: extra for name, extra in extras.items()},
+        "images": check_image_formats(((f"{root / f'transforms_{sp}.json'}: frame {i} ({n})", _frame_image_path(root, n))
+                                       for sp, d in loaded.items() for i, n in enumerate(d["names"])), mixed_images),
     }
     return Scene(
         name=root.resolve().name,
