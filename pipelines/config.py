@@ -14,7 +14,7 @@ Layout of a composed config (``conf/config.yaml`` lists the defaults)::
     train:    pretrain / finetune TrainConfig fields
     eval:     EvalConfig fields (+ whether to evaluate each pretrained expert)
     tracking: MLflow store
-    workdir, cache, seed, threads, progress, baseline, name
+    workdir, cache, seed, threads, progress, baseline, name, controls, equal_time_eval_steps, seeds
 
 Validation happens in two places: OmegaConf rejects unknown keys and wrong types while
 composing (the schema is the dataclasses below), and :func:`validate` checks what a type
@@ -178,7 +178,15 @@ class PipelineConf:
     threads: int = 0
     progress: bool = False
     name: Optional[str] = None
+    # the single-expert controls trained next to the mixtures (docs/moe.md, "The protocol")
+    controls: List[str] = field(default_factory=lambda: ["baseline", "restart", "equal_time"])
+    # steps between two validation points of the equal-time control (None: the finetune's steps / 2)
+    equal_time_eval_steps: Optional[int] = None
+    # repeat the whole pipeline once per seed (``seeds=[0,1,2]``); None: the one ``seed``
+    seeds: Optional[List[int]] = None
 
+
+CONTROLS = ("baseline", "restart", "equal_time")
 
 SCHEMA_NAME = "pipeline_schema"
 DATASET_SCENE_OPTION = "folder"
@@ -403,8 +411,28 @@ def validate(cfg: dict) -> dict:
         raise ConfigValidationError("data.downscale", f"must be >= 1, got {cfg['data']['downscale']}")
     if cfg["threads"] < 0:
         raise ConfigValidationError("threads", f"must be >= 0, got {cfg['threads']}")
+    _validate_protocol(cfg)
     cfg["workdir"] = str(Path(cfg["workdir"]).expanduser().resolve())
     return cfg
+
+
+def _validate_protocol(cfg: dict) -> None:
+    controls = list(CONTROLS) if cfg.get("controls") is None else list(cfg["controls"])
+    unknown = [c for c in controls if c not in CONTROLS]
+    if unknown:
+        raise ConfigValidationError("controls", f"unknown control {unknown[0]!r}; known: {', '.join(CONTROLS)}")
+    if not cfg.get("baseline", True):  # the older switch: no extended baseline, hence no equal-time run either
+        controls = [c for c in controls if c not in ("baseline", "equal_time")]
+    if "equal_time" in controls and "baseline" not in controls:
+        raise ConfigValidationError("controls", "equal_time continues the baseline's run: list baseline too")
+    cfg["controls"] = [c for c in CONTROLS if c in controls]
+    every = cfg.get("equal_time_eval_steps")
+    if every is not None and every < 1:
+        raise ConfigValidationError("equal_time_eval_steps", f"must be >= 1, got {every}")
+    seeds = cfg.get("seeds")
+    if seeds is not None:
+        if not seeds or len(set(seeds)) != len(seeds):
+            raise ConfigValidationError("seeds", f"must be a non-empty list of distinct seeds, got {seeds}")
 
 
 def _check_schema(cfg: dict) -> None:

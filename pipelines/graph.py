@@ -9,6 +9,8 @@ Stages of one pipeline (M experts, k values K)::
     finetune/top{k}, k in K        gate + experts jointly, top-k routing
     finetune/ensemble              all experts jointly, G_i = 1/M
     baseline/extended              expert M-1 keeps training for finetune.steps more steps
+    control/restart                expert M-1 through the finetune's optimizer and schedule (no gate)
+    control/equal_time             the baseline's run kept going to the mixtures' CPU seconds
     evaluate/{model}               every model above (experts optional)
     report                         the table, the plots, the cost of each dB
 
@@ -37,8 +39,11 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY_SOURCES = ("moenerf/**/*.py", "pipelines/stages.py")
+REPORT_SOURCES = ("pipelines/report.py", "pipelines/stats.py")
 SCENE, REPORT = "scene", "report"
 BASELINE = "baseline/extended"
+RESTART = "control/restart"
+EQUAL_TIME = "control/equal_time"
 
 
 @dataclass
@@ -138,7 +143,7 @@ def report_code_version() -> str:
     """A hash of ``pipelines/report.py``: part of the report stage's config, so a changed report
     is rewritten on the next run while every training and evaluation stage stays cached (the
     report module is not in :func:`code_version`, which keys every stage)."""
-    return _source_hash(str(ROOT), ("pipelines/report.py",))
+    return _source_hash(str(ROOT), REPORT_SOURCES)
 
 
 # training settings that change how a stage reports, not what it computes: a stage run with
@@ -239,14 +244,40 @@ def build_plan(cfg: dict[str, Any]) -> Plan:
         spec = add("finetune/ensemble", "finetune", {"moe": mcfg, "num_experts": M, "train": ft_train, "load": load},
                    [SCENE, *experts])
         trained.append(("ensemble", spec.name, moe_budget))
-    if cfg.get("baseline", True):
-        top = experts[-1]
+    controls = list(cfg.get("controls") or [])
+    top = experts[-1]
+    top_factor = float(expert["capacity_factors"][M - 1])
+    control_rows: list[tuple[str, str, dict[str, Any], list[str]]] = []  # (label, stage, budget, training stages)
+    if "baseline" in controls:
         spec = add(BASELINE, "baseline", {"extra_steps": ft_steps, "train": pre_train, "load": load}, [SCENE, top])
-        trained.insert(0, ("baseline", spec.name,
-                           {"pretrain_steps": pre_steps, "extra_steps": ft_steps, "total_steps": pre_steps + ft_steps,
-                            "expert": M - 1, "capacity_factor": float(expert["capacity_factors"][M - 1]),
-                            "statement": f"the highest-resolution expert (expert{M - 1}) trained {pre_steps} + {ft_steps} steps, "
-                                         f"as many extra steps as the MoE finetune takes"}))
+        control_rows.append(("baseline", spec.name,
+                             {"pretrain_steps": pre_steps, "extra_steps": ft_steps, "total_steps": pre_steps + ft_steps,
+                              "expert": M - 1, "capacity_factor": top_factor,
+                              "statement": f"the highest-resolution expert (expert{M - 1}) trained {pre_steps} + {ft_steps} steps, "
+                                           f"as many extra steps as the MoE finetune takes, continuing its pretraining run "
+                                           f"(optimizer state kept)"}, [top, spec.name]))
+    if "restart" in controls:
+        # an M=1 "mixture" without a gate: the finetune's TrainConfig (fresh optimizer, LR from 1.0x,
+        # the same steps, batch and seed), so a gain of the mixture over it is not the restart's
+        spec = add(RESTART, "restart", {"train": ft_train, "load": load}, [SCENE, top])
+        control_rows.append(("restart", spec.name,
+                             {"pretrain_steps": pre_steps, "extra_steps": ft_steps, "total_steps": pre_steps + ft_steps,
+                              "expert": M - 1, "capacity_factor": top_factor,
+                              "statement": f"expert{M - 1} pretrained {pre_steps} steps, then {ft_steps} steps through the "
+                                           f"finetune's optimizer and schedule (fresh optimizer, LR from 1.0x), no gate"},
+                             [top, spec.name]))
+    if "equal_time" in controls:
+        moe_stages = [t for _, t, _ in trained]
+        every = int(cfg.get("equal_time_eval_steps") or max(1, ft_steps // 2))
+        spec = add(EQUAL_TIME, "equal_time",
+                   {"train": pre_train, "load": load, "eval": _no_none({k: v for k, v in cfg["eval"].items() if k != "experts"}),
+                    "eval_every_steps": every, "base_steps": pre_steps + ft_steps},
+                   [SCENE, BASELINE, *experts, *moe_stages])
+        control_rows.append(("equal_time", spec.name,
+                             {"expert": M - 1, "capacity_factor": top_factor, "pretrain_steps": pre_steps,
+                              "statement": f"expert{M - 1}'s baseline run kept training until its training CPU seconds "
+                                           f"equal the most expensive mixture's (pretraining of all {M} experts + finetune)"},
+                             [top, BASELINE, spec.name]))
 
     eval_cfg = _no_none({k: v for k, v in cfg["eval"].items() if k != "experts"})
     models: list[dict[str, Any]] = []
@@ -256,15 +287,20 @@ def build_plan(cfg: dict[str, Any]) -> Plan:
             ev = add(f"evaluate/expert{i}", "evaluate", {"model": f"expert{i}", "eval": eval_cfg, "load": load, "budget": budget},
                      [SCENE, name])
             models.append({"label": f"expert{i}", "role": "expert", "evaluate": ev.name, "train": [name]})
+    for label, train_stage, budget, train_stages in control_rows:
+        ev = add(f"evaluate/{label}", "evaluate", {"model": label, "eval": eval_cfg, "load": load, "budget": budget},
+                 [SCENE, train_stage])
+        models.append({"label": label, "role": "baseline" if label == "baseline" else "control", "evaluate": ev.name,
+                       "train": train_stages})
     for label, train_stage, budget in trained:
         ev = add(f"evaluate/{label}", "evaluate", {"model": label, "eval": eval_cfg, "load": load, "budget": budget},
                  [SCENE, train_stage])
-        pre = [experts[-1]] if label == "baseline" else list(experts)
-        role = "baseline" if label == "baseline" else ("ensemble" if label == "ensemble" else "moe")
-        models.append({"label": label, "role": role, "evaluate": ev.name, "train": [*pre, train_stage]})
+        models.append({"label": label, "role": "ensemble" if label == "ensemble" else "moe", "evaluate": ev.name,
+                       "train": [*experts, train_stage]})
 
     meta = {"scene": scene["name"], "family": expert["family"], "num_experts": M, "lambda_aux": float(moe["lambda_aux"]),
-            "top_k": list(moe["top_k"]), "code_version": version, "name": cfg.get("name") or f"{scene['name']}-{expert['family']}-M{M}"}
+            "top_k": list(moe["top_k"]), "code_version": version,
+            "seed": int(cfg.get("seed", 0)), "controls": controls, "name": cfg.get("name") or f"{scene['name']}-{expert['family']}-M{M}"}
     deps = [m["evaluate"] for m in models] + sorted({t for m in models for t in m["train"]})
     add(REPORT, "report", {"models": models, "meta": {k: v for k, v in meta.items() if k != "code_version"},
                            "report_code": report_code_version()}, deps)

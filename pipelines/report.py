@@ -19,7 +19,13 @@ import math
 from pathlib import Path
 from typing import Any
 
-ROLE_ORDER = {"baseline": 0, "moe": 1, "ensemble": 2, "expert": 3}
+from pipelines import stats
+
+ROLE_ORDER = {"baseline": 0, "control": 1, "moe": 2, "ensemble": 3, "expert": 4}
+SINGLE_ROLES = ("expert", "baseline", "control")
+CONTROL_ROLES = ("baseline", "control")
+MIXTURE_ROLES = ("moe", "ensemble")
+CONTROL_ORDER = {"baseline": 0, "restart": 1, "equal_time": 2}
 
 
 # ---- collecting ---------------------------------------------------------------------------------------
@@ -37,6 +43,12 @@ def collect_models(models_cfg: list[dict[str, Any]], inputs: dict[str, dict[str,
         cpu = [inputs[t].get("cpu_seconds") for t in m["train"]]
         rec["total_cpu_seconds"] = sum(cpu) if all(c is not None for c in cpu) else None
         rec["key"] = ev.get("key")  # the evaluation's stage key: one model shared by several jobs of a sweep
+        curve = inputs[m["train"][-1]].get("curve")
+        if curve:  # the equal-time control's validation PSNR along its run
+            rec["curve"] = curve
+            rec["time_budget"] = inputs[m["train"][-1]].get("budget")
+            # its training CPU is the curve's end (its stage's CPU also holds the validation renders)
+            rec["total_cpu_seconds"] = curve[-1]["cpu_seconds"]
         out.append(rec)
     return out
 
@@ -46,9 +58,17 @@ def model_record(label: str, role: str, results: dict[str, Any], train_seconds: 
     from pipelines.stages import expert_shares
 
     m = results["metrics"]
+    test_views = [r.get("psnr") for r in results.get("per_image") or []]
+    validation = results.get("validation") or {}
+    val_views = [r.get("psnr") for r in validation.get("per_image") or []]
     return {
         "label": label, "role": role,
         "psnr": m["psnr"]["mean"], "ssim": m["ssim"]["mean"], "lpips": m["lpips"]["mean"],
+        # per-view PSNR on the test views (reported) and the validation views (what selection reads)
+        "psnr_ci": stats.mean_ci(test_views) if test_views else None,
+        "test_psnr_per_view": test_views,
+        "val_psnr": (validation.get("psnr") or {}).get("mean"),
+        "val_psnr_per_view": val_views,
         "nonzero_parameters": m["nonzero_parameters"], "total_parameters": m.get("total_parameters"),
         # a mixture's ||w||_0 after pruning the grid entries no routed test point reads (issue 4);
         # single experts are not pruned, so this row is n/a for them
@@ -74,17 +94,96 @@ def ordered(models: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def display_name(label: str) -> str:
     if label.startswith("top") and label[3:].isdigit():
         return f"Top-{label[3:]}"
-    return {"ensemble": "Ens", "baseline": "baseline"}.get(label, label)
+    return {"ensemble": "Ens", "baseline": "baseline", "restart": "restart", "equal_time": "equal-time"}.get(label, label)
 
 
 # ---- numbers ----------------------------------------------------------------------------------------------
+def select_on_validation(models: list[dict[str, Any]], roles: tuple[str, ...]) -> dict[str, Any] | None:
+    """The model of ``roles`` with the best *validation* PSNR (None when no model of those roles
+    has validation views).  Test PSNR never enters: it is what the choice is then reported on."""
+    cands = [m for m in models if m["role"] in roles and m.get("val_psnr") is not None]
+    return max(ordered(cands), key=lambda m: m["val_psnr"]) if cands else None
+
+
+def best_single(models: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The best single model: every pretrained expert and every control, chosen on validation."""
+    return select_on_validation(models, SINGLE_ROLES)
+
+
+def best_control(models: list[dict[str, Any]]) -> dict[str, Any] | None:
+    return select_on_validation(models, CONTROL_ROLES)
+
+
 def reference(models: list[dict[str, Any]]) -> dict[str, Any] | None:
-    """What gains are measured against: the extended baseline, else the highest expert."""
+    """What gains are measured against: the best single model chosen on validation views; without
+    validation views the extended baseline, else the highest expert (and the report says so)."""
+    best = best_single(models)
+    if best is not None:
+        return best
     for m in models:
         if m["role"] == "baseline":
             return m
     experts = [m for m in models if m["role"] == "expert"]
     return ordered(experts)[-1] if experts else None
+
+
+def paired_gain(model: dict[str, Any], ref: dict[str, Any], split: str = "test") -> dict[str, Any] | None:
+    """``model - ref`` per view on ``split`` (test: what is reported)."""
+    key = "test_psnr_per_view" if split == "test" else "val_psnr_per_view"
+    a, b = model.get(key) or [], ref.get(key) or []
+    if not a or len(a) != len(b):
+        return None
+    return stats.paired_difference(a, b)
+
+
+def comparisons(models: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """For every mixture: the paired test-view difference to each control and to the best single
+    model (chosen on validation), and to the best control (chosen on validation)."""
+    controls = sorted([m for m in models if m["role"] in CONTROL_ROLES], key=lambda m: CONTROL_ORDER.get(m["label"], 9))
+    best, best_ctl = best_single(models), best_control(models)
+    rows = []
+    for m in ordered(models):
+        if m["role"] not in MIXTURE_ROLES:
+            continue
+        row = {"label": m["label"], "vs": {c["label"]: paired_gain(m, c) for c in controls},
+               "best_single": best["label"] if best else None, "best_control": best_ctl["label"] if best_ctl else None}
+        row["vs_best_single"] = paired_gain(m, best) if best else None
+        row["vs_best_control"] = paired_gain(m, best_ctl) if best_ctl else None
+        row["time_to_match"] = time_to_match(m, models)
+        rows.append(row)
+    return rows
+
+
+def time_to_match(mixture: dict[str, Any], models: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """How long the equal-time single expert trained before its validation PSNR reached the
+    mixture's: the first point of its curve at or above it (CPU seconds), or None within the budget."""
+    control = next((m for m in models if m.get("curve")), None)
+    target, cpu = mixture.get("val_psnr"), mixture.get("total_cpu_seconds")
+    if control is None or target is None:
+        return None
+    curve = [p for p in control["curve"] if p.get("val_psnr") is not None]
+    hit = next((p for p in curve if p["val_psnr"] >= target), None)
+    at_same = _interp(curve, cpu) if cpu is not None else None
+    out = {"mixture_val_psnr": target, "mixture_cpu_seconds": cpu, "single_val_psnr_at_same_cpu": at_same,
+           "budget_cpu_seconds": curve[-1]["cpu_seconds"] if curve else None,
+           "best_single_val_psnr": max((p["val_psnr"] for p in curve), default=None)}
+    if hit is None:
+        out.update(matched=False, cpu_seconds=None, extra_cpu_seconds=None, ratio=None)
+    else:
+        out.update(matched=True, cpu_seconds=hit["cpu_seconds"], wall_seconds=hit.get("wall_seconds"), step=hit["step"],
+                   extra_cpu_seconds=hit["cpu_seconds"] - cpu if cpu is not None else None,
+                   ratio=hit["cpu_seconds"] / cpu if cpu else None)
+    return out
+
+
+def _interp(curve: list[dict[str, Any]], x: float) -> float | None:
+    """The curve's validation PSNR at ``x`` CPU seconds (linear between points; None outside)."""
+    for a, b in zip(curve, curve[1:]):
+        if a["cpu_seconds"] <= x <= b["cpu_seconds"]:
+            span = b["cpu_seconds"] - a["cpu_seconds"]
+            w = 0.0 if span <= 0 else (x - a["cpu_seconds"]) / span
+            return a["val_psnr"] + w * (b["val_psnr"] - a["val_psnr"])
+    return None
 
 
 def marginal_costs(models: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -100,8 +199,10 @@ def marginal_costs(models: list[dict[str, Any]]) -> list[dict[str, Any]]:
         d_time = _diff(m.get("total_train_seconds"), ref.get("total_train_seconds"))
         d_flops = _diff(m.get("gflops_per_image"), ref.get("gflops_per_image"))
         d_render = _diff(m.get("render_seconds_per_image"), ref.get("render_seconds_per_image"))
+        paired = paired_gain(m, ref)
         row = {"label": m["label"], "reference": ref["label"], "gain_db": gain, "delta_train_seconds": d_time,
-               "delta_gflops_per_image": d_flops, "delta_render_seconds_per_image": d_render}
+               "delta_gflops_per_image": d_flops, "delta_render_seconds_per_image": d_render,
+               "paired": paired, "significance": stats.verdict(paired) if paired else None}
         if gain > 0:
             row["train_seconds_per_db"] = d_time / gain if d_time is not None else None
             row["gflops_per_db"] = d_flops / gain if d_flops is not None else None
@@ -140,13 +241,15 @@ def _fmt(v: Any, kind: str = "") -> str:
         return f"{v:.0f} s" if v >= 10 else f"{v:.1f} s"
     if kind == "db":
         return f"{v:+.2f} dB"
+    if kind == "ci":
+        return "n/a" if not isinstance(v, dict) or v.get("ci_low") is None else f"[{v['ci_low']:.2f}, {v['ci_high']:.2f}] n={v['n']}"
     if isinstance(v, float):
         return f"{v:.3f}" if abs(v) < 1 else (f"{v:.2f}" if abs(v) < 1000 else f"{v:.0f}")
     return str(v)
 
 
 TABLE_ROWS = [
-    ("PSNR ↑", "psnr", ""), ("SSIM ↑", "ssim", ""), ("LPIPS ↓", "lpips", ""),
+    ("PSNR ↑", "psnr", ""), ("PSNR 95% CI (test views)", "psnr_ci", "ci"), ("val PSNR (selects)", "val_psnr", ""), ("SSIM ↑", "ssim", ""), ("LPIPS ↓", "lpips", ""),
     ("‖w‖₀ ↓", "nonzero_parameters", "params"), ("GFLOPs/img ↓", "gflops_per_image", ""),
     ("Time ↓ (own stage)", "train_seconds", "time"), ("Time incl. pretraining", "total_train_seconds", "time"),
     ("Render s/img", "render_seconds_per_image", ""),
@@ -206,21 +309,77 @@ def cost_sentences(rows: list[dict[str, Any]]) -> list[str]:
                              else "no extra training time")
             if r["gflops_per_db"] is not None:
                 parts.append(f"{r['gflops_per_db']:.3f} GFLOPs/image per dB" if r["gflops_per_db"] > 0 else "no extra GFLOPs")
-            out.append(f"{name}: {_fmt(r['gain_db'], 'db')} over the {r['reference']}, costing " + " and ".join(parts) + ".")
+            sig = f" ({r['significance']})" if r.get("significance") == "not significant" else ""
+            out.append(f"{name}: {_fmt(r['gain_db'], 'db')} over the {r['reference']}{sig}, costing " + " and ".join(parts) + ".")
     return out
 
 
 def best_expert_sentence(models: list[dict[str, Any]]) -> str | None:
-    """The other fair reference: the best single-expert model of the run, whichever it is -- any
-    pretrained expert on its own (fewer steps, but possibly a better resolution for the scene) or
-    the extended baseline (the highest expert at the mixture's iteration budget)."""
-    singles = [m for m in models if m["role"] in ("expert", "baseline") and m["psnr"] is not None]
-    mixtures = [m for m in ordered(models) if m["role"] in ("moe", "ensemble") and m["psnr"] is not None]
+    """The best single model of the run -- any pretrained expert on its own (fewer steps, but
+    possibly a better resolution for the scene) or any control -- chosen on validation views,
+    and every mixture's test-view difference to it."""
+    mixtures = [m for m in ordered(models) if m["role"] in MIXTURE_ROLES and m["psnr"] is not None]
+    singles = [m for m in models if m["role"] in SINGLE_ROLES]
     if not singles or not mixtures:
         return None
-    best = max(singles, key=lambda m: m["psnr"])
-    parts = [f"{display_name(m['label'])} {m['psnr'] - best['psnr']:+.2f} dB" for m in mixtures]
-    return f"Against the best single expert ({best['label']}, {best['psnr']:.2f} dB): " + ", ".join(parts) + "."
+    best = best_single(models)
+    if best is None:
+        return "No validation views: the best single model is not chosen (choosing it on the test views would flatter it)."
+    parts = []
+    for m in mixtures:
+        d = paired_gain(m, best)
+        parts.append(f"{display_name(m['label'])} {stats.format_diff(d)}" if d else f"{display_name(m['label'])} {m['psnr'] - best['psnr']:+.2f} dB")
+    return (f"Against the best single model on validation ({display_name(best['label'])}, val {best['val_psnr']:.2f} dB, "
+            f"test {best['psnr']:.2f} dB): " + "; ".join(parts) + ".")
+
+
+def highest_expert_note(models: list[dict[str, Any]]) -> str | None:
+    """Only the highest expert is extended (the paper's protocol); say when another pretrained
+    expert was better on validation, so the reader knows which expert the controls are not."""
+    experts = [m for m in models if m["role"] == "expert"]
+    best = select_on_validation(models, ("expert",))
+    if not experts or best is None:
+        return None
+    top = ordered(experts)[-1]
+    if best["label"] == top["label"]:
+        return f"The highest expert ({top['label']}), which the controls extend, is also the best pretrained expert on validation."
+    return (f"The controls extend the highest expert ({top['label']}, val {top['val_psnr']:.2f} dB), but {best['label']} was the "
+            f"best pretrained expert on validation ({best['val_psnr']:.2f} dB); the best single model is chosen among all of them.")
+
+
+def comparisons_markdown(rows: list[dict[str, Any]], models: list[dict[str, Any]]) -> str:
+    if not rows:
+        return "_No mixture to compare._"
+    labels = list(rows[0]["vs"])
+    head = "| Model | " + " | ".join(f"vs {display_name(c)}" for c in labels) + " | vs best single (val-chosen) |"
+    lines = [head, "|---|" + "---|" * (len(labels) + 1)]
+    for r in rows:
+        cells = [stats.format_diff(r["vs"][c]) if r["vs"][c] else "n/a" for c in labels]
+        best = stats.format_diff(r["vs_best_single"]) + f" ({display_name(r['best_single'])})" if r["vs_best_single"] else "n/a"
+        lines.append(f"| {display_name(r['label'])} | " + " | ".join(cells) + f" | {best} |")
+    return "\n".join(lines)
+
+
+def comparison_sentences(rows: list[dict[str, Any]]) -> list[str]:
+    """One sentence per mixture: its gain over the best control (chosen on validation), in words,
+    and what a single expert needed to match it."""
+    out = []
+    for r in rows:
+        name = display_name(r["label"])
+        d = r.get("vs_best_control")
+        if d:
+            out.append(f"{name} vs the best control ({display_name(r['best_control'])}, chosen on validation): {stats.format_diff(d)}.")
+        t = r.get("time_to_match")
+        if t:
+            if t["matched"]:
+                more = (f"{t['extra_cpu_seconds']:+.0f} CPU s ({t['ratio']:.2f}x the mixture's {t['mixture_cpu_seconds']:.0f} s)"
+                        if t.get("extra_cpu_seconds") is not None else "")
+                out.append(f"{name}: the single expert reached its validation PSNR ({t['mixture_val_psnr']:.2f} dB) after "
+                           f"{t['cpu_seconds']:.0f} CPU s of training, {more}.")
+            else:
+                out.append(f"{name}: the single expert never reached its validation PSNR ({t['mixture_val_psnr']:.2f} dB) within "
+                           f"the budget of {t['budget_cpu_seconds']:.0f} CPU s (best {t['best_single_val_psnr']:.2f} dB).")
+    return out
 
 
 # ---- plots ---------------------------------------------------------------------------------------------------------
@@ -233,13 +392,18 @@ def _pyplot():
     return plt
 
 
-def plot_pareto(models: list[dict[str, Any]], cost_key: str, xlabel: str, path: Path, title: str) -> Path | None:
-    pts = [(m.get(cost_key), m.get("psnr")) for m in models]
+def plot_pareto(models: list[dict[str, Any]], cost_key: str, xlabel: str, path: Path, title: str, *, y_key: str = "psnr",
+                ylabel: str = "test PSNR (dB)", curve: list[dict[str, Any]] | None = None) -> Path | None:
+    pts = [(m.get(cost_key), m.get(y_key)) for m in models]
     if not any(c is not None and p is not None for c, p in pts):
         return None
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.2), dpi=110)
-    colours = {"baseline": "black", "moe": "tab:blue", "ensemble": "tab:red", "expert": "tab:gray"}
+    colours = {"baseline": "black", "control": "tab:purple", "moe": "tab:blue", "ensemble": "tab:red", "expert": "tab:gray"}
+    if curve:
+        xs = [p["cpu_seconds"] for p in curve if p.get("val_psnr") is not None]
+        ys = [p["val_psnr"] for p in curve if p.get("val_psnr") is not None]
+        ax.plot(xs, ys, "-o", color="tab:purple", markersize=3, alpha=0.7, label="single expert kept training (equal-time run)", zorder=1)
     for m, (c, p) in zip(models, pts):
         if c is None or p is None:
             continue
@@ -248,10 +412,11 @@ def plot_pareto(models: list[dict[str, Any]], cost_key: str, xlabel: str, path: 
     front = pareto_front(pts)
     if len(front) > 1:
         ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "--", color="tab:orange", label="Pareto front", zorder=2)
+    if len(front) > 1 or curve:
         ax.legend(loc="best", fontsize=8)
     ax.margins(x=0.12, y=0.12)  # room for the labels of the extreme points
     ax.set_xlabel(xlabel)
-    ax.set_ylabel("test PSNR (dB)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -290,63 +455,89 @@ def _title(meta: dict[str, Any]) -> str:
 
 def write_report(models: list[dict[str, Any]], meta: dict[str, Any], out_dir: str | Path, plots: bool = True) -> dict[str, Path]:
     """report.md, report.json and (``plots``) the PNGs in ``out_dir``; returns name -> path."""
+    from pipelines.stages import COMPARISON_PROTOCOL
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     main = [m for m in models if m["role"] != "expert"]
     experts = [m for m in models if m["role"] == "expert"]
     costs = marginal_costs(models)
+    comps = comparisons(models)
+    curve = next((m["curve"] for m in models if m.get("curve")), None)
     files: dict[str, Path] = {}
     title = _title(meta)
     if plots:
-        for name, key, label in (("psnr_vs_gflops", "gflops_per_image", "GFLOPs per image"),
-                                 ("psnr_vs_time", "total_train_seconds", "training seconds (incl. pretraining)")):
-            p = plot_pareto(ordered(models), key, label, out_dir / f"{name}.png", title)
-            if p:
-                files[name] = p
+        p = plot_pareto(ordered(models), "gflops_per_image", "GFLOPs per image", out_dir / "psnr_vs_gflops.png", title)
+        if p:
+            files["psnr_vs_gflops"] = p
+        p = plot_pareto(ordered(models), "total_cpu_seconds", "training CPU seconds (incl. pretraining)", out_dir / "psnr_vs_time.png",
+                        title, y_key="val_psnr", ylabel="validation PSNR (dB)", curve=curve)
+        if p:
+            files["psnr_vs_time"] = p
         p = plot_expert_share(models, out_dir / "expert_share.png")
         if p:
             files["expert_share"] = p
 
-    budget = next((m["budget"] for m in models if m["role"] == "baseline" and m.get("budget")), None)
-    moe_budget = next((m["budget"] for m in models if m["role"] in ("moe", "ensemble") and m.get("budget")), None)
+    budgets = [(m["label"], m["budget"]) for m in sorted(main, key=lambda m: (ROLE_ORDER.get(m["role"], 9), CONTROL_ORDER.get(m["label"], 9)))
+               if m["role"] in CONTROL_ROLES and m.get("budget")]
+    moe_budget = next((m["budget"] for m in models if m["role"] in MIXTURE_ROLES and m.get("budget")), None)
     lines = [f"# Report: {title}", "", "## Comparison (shape of the paper's Table 1)", "", table_markdown(main) if main else "_no models_", ""]
     if experts:
         lines += ["Single experts (pretraining only):", "", table_markdown(experts), ""]
-    lines += ["## What each dB costs", "", costs_markdown(costs), ""]
-    lines += [f"- {s}" for s in cost_sentences(costs)]
+    lines += ["## Mixtures against the controls (paired per test view)", "",
+              comparisons_markdown(comps, models), ""]
+    lines += [f"- {s}" for s in comparison_sentences(comps)]
     best = best_expert_sentence(models)
     if best:
         lines.append(f"- {best}")
-    lines += ["", "## Iteration budget", ""]
-    if budget:
-        lines.append(f"- baseline: {budget.get('statement')}")
+    note = highest_expert_note(models)
+    if note:
+        lines.append(f"- {note}")
+    lines += ["", "## What each dB costs", "", costs_markdown(costs), ""]
+    lines += [f"- {s}" for s in cost_sentences(costs)]
+    lines += ["", "## Iteration and time budget", ""]
+    for label, b in budgets:
+        lines.append(f"- {display_name(label)}: {b.get('statement')}")
     if moe_budget:
         lines.append(f"- MoE / ensemble: {moe_budget.get('statement')}")
-    lines += ["", "Times are training wall seconds as measured by the stages that produced each model "
-                  "(a stage reused from the cache keeps the time it took when it ran).  On a shared machine wall "
-                  "time depends on the other load; the CPU seconds of the stages (all threads, including data "
-                  "loading) say what the work itself cost.", ""]
+    if curve:
+        lines += ["", "Equal-time single expert, validation PSNR along its run:", "",
+                  "| step | training CPU s | training wall s | val PSNR |", "|---:|---:|---:|---:|"]
+        lines += [f"| {p['step']} | {p['cpu_seconds']:.0f} | {p['wall_seconds']:.0f} | {_fmt(p.get('val_psnr'))} |" for p in curve]
+    lines += ["", "Selection (the best single model, the best control) reads validation views only; every PSNR in the "
+                  "tables is on the test views.  A difference whose 95% CI includes 0 is not significant.  Times are "
+                  "training wall seconds as measured by the stages that produced each model (a stage reused from the "
+                  "cache keeps the time it took when it ran); the CPU seconds of the stages (all threads, including data "
+                  "loading) say what the work itself cost and are what the equal-time control matches.", ""]
     lines += ["## Figures", ""] + [f"![{k}]({v.name})" for k, v in files.items()]
     md = out_dir / "report.md"
     md.write_text("\n".join(lines) + "\n")
     js = out_dir / "report.json"
-    js.write_text(json.dumps({"meta": meta, "models": models, "costs": costs}, indent=2, default=str))
+    js.write_text(json.dumps({"meta": meta, "protocol": COMPARISON_PROTOCOL, "models": models, "costs": costs,
+                              "comparisons": comps}, indent=2, default=str))
     return {"report": md, "report_json": js, **files}
 
 
 def summary_text(models: list[dict[str, Any]], meta: dict[str, Any] | None = None) -> str:
     """A few lines for the terminal."""
     rows = ordered([m for m in models if m["role"] != "expert"]) or ordered(models)
-    header = f"{'model':<10} {'PSNR':>7} {'SSIM':>6} {'LPIPS':>6} {'||w||0':>8} {'GFLOPs':>8} {'train s':>8} {'total s':>8}"
+    header = (f"{'model':<10} {'PSNR':>7} {'95% CI':>15} {'val':>7} {'SSIM':>6} {'LPIPS':>6} {'||w||0':>8} {'GFLOPs':>8} "
+              f"{'train s':>8} {'total s':>8} {'CPU s':>8}")
     lines = [header]
     for m in rows:
-        lines.append(f"{display_name(m['label']):<10} {_fmt(m['psnr']):>7} {_fmt(m['ssim']):>6} {_fmt(m['lpips']):>6} "
-                     f"{_fmt(m['nonzero_parameters'], 'params'):>8} {_fmt(m['gflops_per_image']):>8} "
-                     f"{_fmt(m['train_seconds']):>8} {_fmt(m['total_train_seconds']):>8}")
+        ci = m.get("psnr_ci") or {}
+        ci_s = f"[{ci['ci_low']:.2f},{ci['ci_high']:.2f}]" if ci.get("ci_low") is not None else "n/a"
+        lines.append(f"{display_name(m['label']):<10} {_fmt(m['psnr']):>7} {ci_s:>15} {_fmt(m.get('val_psnr')):>7} {_fmt(m['ssim']):>6} "
+                     f"{_fmt(m['lpips']):>6} {_fmt(m['nonzero_parameters'], 'params'):>8} {_fmt(m['gflops_per_image']):>8} "
+                     f"{_fmt(m['train_seconds']):>8} {_fmt(m['total_train_seconds']):>8} {_fmt(m.get('total_cpu_seconds')):>8}")
+    lines += comparison_sentences(comparisons(models))
     lines += cost_sentences(marginal_costs(models))
     best = best_expert_sentence(models)
     if best:
         lines.append(best)
+    note = highest_expert_note(models)
+    if note:
+        lines.append(note)
     return "\n".join(lines)
 
 
@@ -434,16 +625,122 @@ def write_sweep_report(jobs: list[dict[str, Any]], out_dir: str | Path) -> dict[
                   f"reused from the cache: {len(reused)} (their original runs took {saved:.1f} s)", ""]
     best = []
     for j in jobs:
-        costs = marginal_costs(j["models"])
-        for r in costs:
-            best.append((r["gain_db"], j["meta"], r))
-    if best:
-        g, meta, r = max(best, key=lambda t: t[0])
-        verdict = "no gain anywhere in the sweep" if g <= 0 else f"best gain {g:+.2f} dB"
-        lines += ["## Verdict", "", f"- {verdict}: {display_name(r['label'])} at M={meta['num_experts']}, λ={meta['lambda_aux']:g}", ""]
+        ref = reference(j["models"])
+        for r in marginal_costs(j["models"]):
+            m = next(x for x in j["models"] if x["label"] == r["label"])
+            # the verdict picks on validation (test is only reported); without validation views, on nothing
+            val_gain = None if ref is None or m.get("val_psnr") is None or ref.get("val_psnr") is None else m["val_psnr"] - ref["val_psnr"]
+            best.append((val_gain, j["meta"], r))
+    chosen = [b for b in best if b[0] is not None]
+    if chosen:
+        g, meta, r = max(chosen, key=lambda t: t[0])
+        sig = f", {r['significance']}" if r.get("significance") else ""
+        verdict = ("no gain on validation anywhere in the sweep" if g <= 0 else
+                   f"best validation gain {g:+.2f} dB; on the test views {r['gain_db']:+.2f} dB over {r['reference']}{sig}")
+        lines += ["## Verdict (chosen on validation views)", "",
+                  f"- {verdict}: {display_name(r['label'])} at M={meta['num_experts']}, λ={meta['lambda_aux']:g}", ""]
+    elif best:
+        lines += ["## Verdict", "", "- no validation views: no configuration is chosen (the test views are only reported)", ""]
+    seeds = seed_groups(jobs)
+    if seeds:
+        lines += ["## Across seeds", ""] + seeds + [""]
     lines += ["## Figures", ""] + [f"![{k}]({v.name})" for k, v in files.items()]
     md = out_dir / "sweep_report.md"
     md.write_text("\n".join(lines) + "\n")
     js = out_dir / "sweep_report.json"
     js.write_text(json.dumps([{"meta": j["meta"], "models": j["models"], "run_id": j.get("run_id")} for j in jobs], indent=2, default=str))
     return {"sweep_report": md, "sweep_report_json": js, **files}
+
+
+# ---- repeated pipelines (seeds) ------------------------------------------------------------------------------------------
+def seeds_table(jobs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Across the pipelines of ``jobs`` (one per seed, same settings otherwise): every model's
+    test PSNR mean and spread, and each mixture's gain over its job's best control (chosen on
+    that job's validation views) -- the per-seed paired mean, and in how many seeds it was
+    significant."""
+    labels = []
+    for j in jobs:
+        for m in ordered(j["models"]):
+            if m["label"] not in labels:
+                labels.append(m["label"])
+    models = {}
+    for label in labels:
+        recs = [next((m for m in j["models"] if m["label"] == label), None) for j in jobs]
+        recs = [r for r in recs if r is not None]
+        models[label] = {"role": recs[0]["role"], "psnr": stats.across_seeds([r["psnr"] for r in recs]),
+                         "val_psnr": stats.across_seeds([r.get("val_psnr") for r in recs])}
+    gains: dict[str, dict[str, Any]] = {}
+    for j in jobs:
+        for row in comparisons(j["models"]):
+            d = row.get("vs_best_control")
+            g = gains.setdefault(row["label"], {"means": [], "significant": 0, "seeds": 0, "against": [], "ci": []})
+            g["seeds"] += 1
+            g["against"].append(row.get("best_control"))
+            if d and d.get("mean") is not None:
+                g["means"].append(d["mean"])
+                g["ci"].append([d.get("ci_low"), d.get("ci_high")])
+                g["significant"] += int(bool(d.get("significant")) and d["mean"] > 0)
+    for g in gains.values():
+        g["across"] = stats.across_seeds(g["means"])
+    return {"seeds": [j["meta"].get("seed") for j in jobs], "models": models, "gains": gains}
+
+
+def seeds_markdown(table: dict[str, Any]) -> str:
+    n = len(table["seeds"])
+    lines = [f"Seeds {', '.join(str(s) for s in table['seeds'])} ({n} pipelines): test PSNR mean ± std across seeds "
+             f"(validation PSNR in brackets).", "", "| model | test PSNR | val PSNR | min | max |", "|---|---:|---:|---:|---:|"]
+    for label, m in table["models"].items():
+        p, v = m["psnr"], m["val_psnr"]
+        lines.append(f"| {display_name(label)} | {_pm(p)} | {_pm(v)} | {_fmt(p['min'])} | {_fmt(p['max'])} |")
+    if table["gains"]:
+        lines += ["", "| mixture | gain over the best control, mean ± std across seeds | per seed [95% CI over views] | "
+                      "seeds with a significant gain |", "|---|---:|---|---:|"]
+        for label, g in table["gains"].items():
+            per = "; ".join(f"{m:+.2f} [{c[0]:+.2f}, {c[1]:+.2f}] vs {display_name(a or '?')}" if c[0] is not None else f"{m:+.2f}"
+                            for m, c, a in zip(g["means"], g["ci"], g["against"]))
+            lines.append(f"| {display_name(label)} | {_pm(g['across'], signed=True)} | {per} | {g['significant']}/{g['seeds']} |")
+    return "\n".join(lines)
+
+
+def _pm(s: dict[str, Any], signed: bool = False) -> str:
+    if s.get("mean") is None:
+        return "n/a"
+    mean = f"{s['mean']:+.2f}" if signed else f"{s['mean']:.2f}"
+    return mean if s.get("std") is None else f"{mean} ± {s['std']:.2f}"
+
+
+def seed_groups(jobs: list[dict[str, Any]]) -> list[str]:
+    """Markdown for every group of jobs that differ only in their seed (a multirun over ``seed``)."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for j in jobs:
+        meta = j["meta"]
+        key = (meta.get("scene"), meta.get("family"), meta.get("num_experts"), meta.get("lambda_aux"), tuple(meta.get("top_k") or ()))
+        groups.setdefault(key, []).append(j)
+    out = []
+    for key, group in groups.items():
+        if len({j["meta"].get("seed") for j in group}) > 1:
+            out += [f"### {key[0]} · {key[1]} · M={key[2]} · λ={key[3]:g}", "", seeds_markdown(seeds_table(group)), ""]
+    return out
+
+
+def write_seeds_report(jobs: list[dict[str, Any]], out_dir: str | Path) -> dict[str, Path]:
+    """``seeds_report.md`` / ``.json`` for the pipelines of one ``seeds=[...]`` run."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = seeds_table(jobs)
+    md = out_dir / "seeds_report.md"
+    md.write_text(f"# Across seeds: {_title(jobs[0]['meta'])}\n\n" + seeds_markdown(table) + "\n")
+    js = out_dir / "seeds_report.json"
+    js.write_text(json.dumps(table, indent=2, default=str))
+    return {"seeds_report": md, "seeds_report_json": js}
+
+
+def seeds_summary_text(table: dict[str, Any]) -> str:
+    lines = [f"across seeds {table['seeds']}:"]
+    for label, m in table["models"].items():
+        lines.append(f"  {display_name(label):<10} test {_pm(m['psnr'])}  val {_pm(m['val_psnr'])}")
+    for label, g in table["gains"].items():
+        words = "significant in every seed" if g["significant"] == g["seeds"] else (
+            f"not significant in {g['seeds'] - g['significant']} of {g['seeds']} seeds")
+        lines.append(f"  {display_name(label)} over the best control: {_pm(g['across'], signed=True)} dB ({words})")
+    return "\n".join(lines)

@@ -90,8 +90,16 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
         report = outputs.get("report") or {}
         for m in report.get("models", []):
             tracker.log_metrics(run_id, {f"{key}/{m['label']}": m[key] for key in
-                                         ("psnr", "ssim", "lpips", "gflops_per_image", "nonzero_parameters", "train_seconds",
-                                          "total_train_seconds") if m.get(key) is not None})
+                                         ("psnr", "val_psnr", "ssim", "lpips", "gflops_per_image", "nonzero_parameters",
+                                          "train_seconds", "total_train_seconds", "total_cpu_seconds") if m.get(key) is not None})
+            ci = m.get("psnr_ci") or {}
+            if ci.get("ci_low") is not None:
+                tracker.log_metrics(run_id, {f"psnr_ci_low/{m['label']}": ci["ci_low"], f"psnr_ci_high/{m['label']}": ci["ci_high"]})
+        for row in comparison_rows(report.get("models", [])):
+            d = row.get("vs_best_control") or {}
+            if d.get("mean") is not None:
+                tracker.log_metrics(run_id, {f"gain_vs_best_control/{row['label']}": d["mean"],
+                                             f"gain_significant/{row['label']}": float(bool(d.get("significant")))})
         for path in (report.get("files") or {}).values():
             tracker.log_artifact(run_id, Path(workdir) / path, "report")
         if seconds is not None:
@@ -101,6 +109,59 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
             tracker.end_run(run_id, "FAILED", exc)
         raise
     tracker.end_run(run_id, "FINISHED")
+
+
+def comparison_rows(models: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    from pipelines.report import comparisons
+
+    return comparisons(models) if models else []
+
+
+def objective(models: list[dict[str, Any]]) -> float | None:
+    """What a Hydra sweeper optimises: the best mixture's *validation* PSNR (None without
+    validation views -- a sweep must not select on the test views)."""
+    vals = [m["val_psnr"] for m in models if m["role"] in ("moe", "ensemble") and m.get("val_psnr") is not None]
+    return max(vals) if vals else None
+
+
+def run_seeds(configs: list[dict[str, Any]], out_dir: str | Path, *, extra_artifacts: list[str | Path] = (), echo=None,
+              run_name: str | None = None) -> dict[str, Any]:
+    """Repeat the pipeline once per config of ``configs`` (the same settings under different seeds)
+    and write the across-seed report into ``out_dir``.  With tracking, one MLflow run holds the
+    seeds' pipeline runs as children and the across-seed report as artifacts."""
+    from pipelines.report import seeds_table, write_seeds_report
+    from pipelines.tracking import Tracker, resolve_tracking
+
+    first = validate(configs[0])
+    tracking = resolve_tracking(first.get("tracking"), Path(first["workdir"]).resolve())
+    parent = os.environ.get(SWEEP_RUN_ENV) or None
+    tracker = Tracker(tracking) if tracking else None
+    seeds = [int(c.get("seed", 0)) for c in configs]
+    run_id = tracker.start_run(run_name or f"seeds:{','.join(map(str, seeds))}", parent_run_id=parent,
+                               tags={"moenerf.kind": "seeds"}) if tracker else None
+    summaries = []
+    try:
+        for cfg in configs:
+            say = echo or (lambda s: None)
+            say(f"== seed {cfg.get('seed')} ==")
+            summaries.append(run_pipeline(cfg, parent_run_id=run_id, run_name=f"seed:{cfg.get('seed')}",
+                                          extra_artifacts=extra_artifacts, echo=echo))
+        files = write_seeds_report(summaries, out_dir)
+    except BaseException as exc:
+        if tracker is not None:
+            with contextlib.suppress(Exception):
+                tracker.end_run(run_id, "FAILED", exc)
+        raise
+    if tracker is not None:
+        for path in files.values():
+            tracker.log_artifact(run_id, path, "report")
+        table = seeds_table(summaries)
+        for label, g in table["gains"].items():
+            if g["across"]["mean"] is not None:
+                tracker.log_metrics(run_id, {f"gain_vs_best_control_mean/{label}": g["across"]["mean"]})
+        tracker.end_run(run_id, "FINISHED")
+    return {"summaries": summaries, "files": {k: str(v) for k, v in files.items()}, "run_id": run_id,
+            "table": seeds_table(summaries)}
 
 
 def pipeline_summary(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: str | Path, *, run_id: str | None = None,
@@ -190,8 +251,28 @@ def _hydra_main():
         multirun = hc.mode == RunMode.MULTIRUN
         run_name = f"job:{hc.job.override_dirname or hc.job.num}" if multirun else None
         hydra_files = sorted((out_dir / hc.output_subdir).glob("*.yaml")) if hc.output_subdir else []
-        summary = run_pipeline(plain, run_name=run_name, extra_artifacts=hydra_files,
-                               echo=lambda s: print(s, flush=True))
+        echo = lambda s: print(s, flush=True)  # noqa: E731
+        if plain.get("seeds"):
+            from pipelines.report import seeds_summary_text
+
+            configs = []
+            for seed in plain["seeds"]:
+                one = cfg.copy()
+                one.seed, one.seeds = int(seed), None  # ${seed} interpolations (train.*.seed) follow
+                configs.append(validate(OmegaConf.to_container(one, resolve=True)))
+            result = run_seeds(configs, out_dir, extra_artifacts=hydra_files, echo=echo, run_name=run_name)
+            for summary in result["summaries"]:
+                print()
+                print(f"seed {summary['meta'].get('seed')}:")
+                print(summary_text(summary["models"], summary["meta"]))
+            print()
+            print(seeds_summary_text(result["table"]))
+            print(f"seeds report: {result['files']['seeds_report']}")
+            (out_dir / SUMMARY_NAME).write_text(json.dumps({**result["summaries"][0], "seeds": result["summaries"]}, indent=2, default=str))
+            vals = [objective(s["models"]) for s in result["summaries"]]
+            vals = [v for v in vals if v is not None]
+            return sum(vals) / len(vals) if vals else None
+        summary = run_pipeline(plain, run_name=run_name, extra_artifacts=hydra_files, echo=echo)
         summary["overrides"] = list(hc.overrides.task)
         (out_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str))
         print()
@@ -199,8 +280,7 @@ def _hydra_main():
         print(f"report: {summary['report_files'].get('report')}")
         if summary["run_id"]:
             print(f"MLflow run {summary['run_id']} in {summary['tracking']['uri']}   (open: {local_ui_hint(summary['tracking'])})")
-        best = [m["psnr"] for m in summary["models"] if m["role"] == "moe" and m["psnr"] is not None]
-        return max(best) if best else None
+        return objective(summary["models"])
 
     return main
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import math
 import random
 import shutil
 import signal
@@ -282,19 +283,30 @@ def _training_outputs(res, field_path: Path, stage_dir: Path) -> dict[str, Any]:
     }
 
 
-def _train_and_save(ctx: StageContext, field, scene, train_cfg) -> dict[str, Any]:
-    from moenerf.fields.checkpoint import save_checkpoint
+def _train(ctx: StageContext, field, scene, train_cfg):
     from moenerf.train import train_field
 
-    res = train_field(field, scene, train_cfg, out_dir=ctx.stage_dir, on_log=ctx.log_metrics)
+    return train_field(field, scene, train_cfg, out_dir=ctx.stage_dir, on_log=ctx.log_metrics)
+
+
+def _save_field(ctx: StageContext, field, step: int, occupancy) -> dict[str, Any]:
+    """Write the stage's model (with the occupancy grid it was trained with: space that grid marks
+    empty was never trained) and name its files."""
+    from moenerf.fields.checkpoint import save_checkpoint
+
     field_path = ctx.stage_dir / FIELD_NAME
-    # the occupancy grid travels with the field: space it marks empty was never trained
-    occupancy = res.occupancy.state_dict() if res.occupancy is not None else None
-    save_checkpoint(field_path, res.field, train_step=res.final_step, stage=ctx.spec.name, stage_key=ctx.spec.key,
-                    occupancy=occupancy)
+    save_checkpoint(field_path, field, train_step=step, stage=ctx.spec.name, stage_key=ctx.spec.key, occupancy=occupancy)
     if (ctx.tracking or {}).get("log_checkpoints", True):
         ctx.log_artifact(field_path, "checkpoint")
-    return _training_outputs(res, field_path, ctx.stage_dir)
+    return {"files": {"checkpoint": field_path, "training_state": ctx.stage_dir / "checkpoint.pt"},
+            "num_parameters": int(field.num_parameters()), "resolution": field.resolution()}
+
+
+def _train_and_save(ctx: StageContext, field, scene, train_cfg) -> dict[str, Any]:
+    res = _train(ctx, field, scene, train_cfg)
+    occupancy = res.occupancy.state_dict() if res.occupancy is not None else None
+    _save_field(ctx, res.field, res.final_step, occupancy)
+    return _training_outputs(res, ctx.stage_dir / FIELD_NAME, ctx.stage_dir)
 
 
 # ---- the real stages -----------------------------------------------------------------------------------------
@@ -391,6 +403,155 @@ def baseline_stage(ctx: StageContext) -> dict[str, Any]:
     return out
 
 
+@register_stage("restart")
+def restart_stage(ctx: StageContext) -> dict[str, Any]:
+    """The restart control: the highest expert through exactly what the finetune stage does to a
+    mixture -- a fresh optimizer, the finetune's TrainConfig (steps, LR schedule from 1.0x,
+    batch, seed, occupancy refreshes, losses) -- without a gate: an M=1 "mixture".  It starts
+    from the expert's weights only, never from its pretraining's optimizer state or step."""
+    from moenerf.fields.checkpoint import load_checkpoint
+
+    _prepare(ctx)
+    scene = _scene(ctx)
+    (expert_dep,) = ctx.dep_of_kind("pretrain")
+    field, _ = load_checkpoint(ctx.file(expert_dep, "checkpoint"))
+    out = _train_and_save(ctx, field, scene, _train_config(ctx.config["train"], ctx))
+    out["training"]["pretrain_seconds"] = float(ctx.inputs[expert_dep]["training"].get("train_seconds") or 0.0)
+    return out
+
+
+def moe_cpu_budget(inputs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The CPU seconds of the most expensive mixture among ``inputs``: every pretraining plus
+    its own finetune (what the equal-time control must match)."""
+    pre = [o for o in inputs.values() if o.get("kind") == "pretrain"]
+    fts = {n: o for n, o in inputs.items() if o.get("kind") == "finetune"}
+    if not fts:
+        raise ValueError("the equal-time control needs at least one finetuned mixture to match")
+    pre_cpu = sum(float(o.get("cpu_seconds") or 0.0) for o in pre)
+    per = {n: pre_cpu + float(o.get("cpu_seconds") or 0.0) for n, o in fts.items()}
+    worst = max(per, key=per.get)
+    return {"cpu_seconds": per[worst], "stage": worst, "per_mixture": per, "pretrain_cpu_seconds": pre_cpu}
+
+
+@register_stage("equal_time")
+def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
+    """The equal-time control: the baseline's run (expert M-1, optimizer state and all) keeps
+    training, at the baseline's per-step LR decay, until the expert's training CPU seconds
+    (its pretraining + the baseline's extension + this stage's training) equal the most
+    expensive mixture's (the pretraining of every expert + its finetune).  Every
+    ``eval_every_steps`` it renders the validation views: the single-expert PSNR-vs-time curve.
+    Resumable: the curve so far is in ``curve.json`` next to the training checkpoint."""
+    from moenerf.fields.checkpoint import load_checkpoint
+    from moenerf.train import CHECKPOINT_NAME, TrainConfig
+
+    _prepare(ctx)
+    cfg = ctx.config
+    scene = _scene(ctx)
+    baseline = ctx.inputs[next(d for d in ctx.spec.deps if ctx.inputs[d].get("kind") == "baseline")]
+    top = ctx.inputs[ctx.dep_of_kind("pretrain")[-1]]
+    budget = moe_cpu_budget(ctx.inputs)
+    start_cpu = float(top.get("cpu_seconds") or 0.0) + float(baseline.get("cpu_seconds") or 0.0)
+    start_wall = float(top["training"].get("train_seconds") or 0.0) + float(baseline["training"].get("train_seconds") or 0.0)
+    base_steps = int(cfg["base_steps"])
+    lr_decay = float(cfg["train"].get("lr_decay") or TrainConfig.lr_decay)
+    every = int(cfg["eval_every_steps"])
+
+    state = ctx.stage_dir / CHECKPOINT_NAME
+    curve_path = ctx.stage_dir / "curve.json"
+    if not state.is_file() or not curve_path.is_file():
+        tmp = state.with_suffix(".copy")
+        shutil.copyfile(ctx.file(BASELINE_DEP(ctx), "training_state"), tmp)
+        tmp.replace(state)
+        field, saved = load_checkpoint(ctx.file(BASELINE_DEP(ctx), "checkpoint"))
+        step = int(baseline["training"]["final_step"])
+        val = validation_metrics(field, scene, cfg["eval"], saved.get("occupancy"))
+        curve = [{"step": step, "cpu_seconds": start_cpu, "wall_seconds": start_wall,
+                  "val_psnr": (val or {}).get("psnr", {}).get("mean")}]
+        _write_json(curve_path, curve)
+    curve = json.loads(curve_path.read_text())
+    step = int(curve[-1]["step"])
+    field, _ = load_checkpoint(ctx.file(BASELINE_DEP(ctx), "checkpoint"))  # train_field resumes the state in the stage folder
+    res = None
+    while curve[-1]["cpu_seconds"] < budget["cpu_seconds"]:
+        remaining = budget["cpu_seconds"] - curve[-1]["cpu_seconds"]
+        chunk = every
+        if len(curve) > 1:  # the last chunk stops near the budget instead of overshooting by a chunk
+            per_step = (curve[-1]["cpu_seconds"] - curve[-2]["cpu_seconds"]) / max(1, curve[-1]["step"] - curve[-2]["step"])
+            chunk = max(1, min(every, math.ceil(remaining / max(per_step, 1e-9))))
+        target = step + chunk
+        # lr_decay ** (step / steps) with lr_decay' = lr_decay ** (target / base_steps): the LR at
+        # every step is lr_decay ** (step / base_steps), the baseline's own per-step decay, so the
+        # chunks join into one run
+        train_cfg = _train_config(cfg["train"], ctx, steps=target, lr_decay=lr_decay ** (target / base_steps))
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        res = _train(ctx, field, scene, train_cfg)
+        cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+        step, field = res.final_step, res.field
+        occ = res.occupancy.state_dict() if res.occupancy is not None else None
+        val = validation_metrics(res.field, scene, cfg["eval"], occ)
+        curve.append({"step": step, "cpu_seconds": curve[-1]["cpu_seconds"] + cpu, "wall_seconds": curve[-1]["wall_seconds"] + wall,
+                      "val_psnr": (val or {}).get("psnr", {}).get("mean")})
+        _write_json(curve_path, curve)
+        ctx.log_metrics(step, {"val_psnr": curve[-1]["val_psnr"] or float("nan"), "train_cpu_seconds": curve[-1]["cpu_seconds"]})
+    if res is None:  # nothing left to train (the budget was reached before, or by the baseline): reload the state
+        res = _train(ctx, field, scene, _train_config(cfg["train"], ctx, steps=step, lr_decay=lr_decay ** (step / base_steps)))
+    out = _save_field(ctx, res.field, res.final_step, res.occupancy.state_dict() if res.occupancy is not None else None)
+    out["training"] = {"start_step": int(curve[0]["step"]), "steps_run": step - int(curve[0]["step"]), "final_step": step,
+                       "train_seconds": curve[-1]["wall_seconds"] - start_wall}
+    out["training"]["train_cpu_seconds"] = curve[-1]["cpu_seconds"] - start_cpu
+    out["curve"] = curve
+    out["budget"] = budget
+    ctx.log_artifact(curve_path)
+    return out
+
+
+def BASELINE_DEP(ctx: StageContext) -> str:  # noqa: N802  (reads as the constant it stands for)
+    return next(d for d in ctx.spec.deps if ctx.inputs[d].get("kind") == "baseline")
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    tmp.replace(path)
+
+
+def validation_metrics(field, scene, eval_cfg: dict[str, Any], occupancy=None) -> dict[str, Any] | None:
+    """PSNR of every validation view (what model selection reads), rendered as the evaluation
+    renders (same step, skip threshold and empty-space grid).  None when the scene has no
+    validation views.  Cheaper than the test evaluation: no LPIPS, FLOP meter or renders."""
+    import torch
+
+    from moenerf.evaluate import EvalConfig, build_eval_occupancy
+    from moenerf.metrics import psnr
+    from moenerf.occupancy import OccupancyGrid
+    from moenerf.render import render_image
+    from moenerf.train import render_settings_for
+
+    if "val" not in scene.splits or scene.split("val").num_images == 0:
+        return None
+    cfg = EvalConfig(**{k: v for k, v in eval_cfg.items() if k != "split"})
+    split = scene.split("val")
+    field.eval()
+    if hasattr(field, "set_filter_step"):
+        field.set_filter_step(render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold).step_size)
+    settings = render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold)
+    if isinstance(occupancy, dict):
+        occupancy = OccupancyGrid.from_state_dict(occupancy)
+    if occupancy is None:
+        occupancy = build_eval_occupancy(field, settings, cfg.occupancy_resolution)
+    origins, dirs = split.rays()
+    rows = []
+    H, W = split.height, split.width
+    with torch.no_grad():
+        for i in range(split.num_images):
+            out = render_image(field, origins[i].to(field.aabb.device), dirs[i].to(field.aabb.device), settings, occupancy, cfg.chunk)
+            pred = out["rgb"].reshape(H, W, 3).clamp(0, 1).float().cpu().numpy()
+            rows.append({"name": split.names[i], "psnr": psnr(pred, split.images[i].numpy())})
+    vals = [r["psnr"] for r in rows]
+    mean = sum(vals) / len(vals)
+    return {"split": "val", "num_images": len(rows), "psnr": {"mean": mean}, "per_image": rows}
+
+
 @register_stage("evaluate")
 def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
     from moenerf.evaluate import EvalConfig, evaluate_field
@@ -409,7 +570,13 @@ def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
     training = ctx.inputs[model_dep].get("training")
     extra = {"model": cfg["model"], "budget": cfg["budget"], "training": training,
              "stage": {"name": ctx.spec.name, "key": ctx.spec.key, "model_stage": model_dep, "model_key": ctx.inputs[model_dep]["key"]}}
+    # validation first: evaluate_field leaves the field as it found it, and selection reads these
+    validation = validation_metrics(field, scene, cfg["eval"], saved.get("occupancy"))
+    extra["validation"] = validation
     results = evaluate_field(field, scene, eval_cfg, ctx.stage_dir, extra=extra, occupancy=saved.get("occupancy"))
+    results = json.loads((ctx.stage_dir / "results.json").read_text())  # as written (plain JSON types)
+    results["protocol"]["comparison"] = COMPARISON_PROTOCOL
+    _write_json(ctx.stage_dir / "results.json", results)
     summary = summarize_results(results)
     ctx.log_summary({k: v for k, v in summary.items() if v is not None})
     ctx.log_artifact(ctx.stage_dir / "results.json")
@@ -419,11 +586,34 @@ def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
             "model": cfg["model"], "metrics": summary}
 
 
+COMPARISON_PROTOCOL = {
+    "splits": "train views train; validation views select (the best single model, the best control, a sweep's "
+              "objective and verdict); test views are reported and never selected on",
+    "controls": {
+        "baseline": "the highest-resolution expert continues its pretraining run for the finetune's steps (Adam state "
+                    "and step kept; its LR follows the tail of a (pretrain + finetune)-step schedule, 0.1^(s/(P+F)), "
+                    "so it restarts at about 0.2x after pretraining ended at 0.1x): the paper's same-iterations baseline",
+        "restart": "the highest-resolution expert through the finetune stage's own optimizer and schedule (fresh Adam, "
+                   "LR from 1.0x, the same steps, batch, seed and losses), without a gate: what a mixture's gain owes "
+                   "to the restart alone",
+        "equal_time": "the baseline's run kept training (same per-step LR decay) until the expert's training CPU seconds "
+                      "equal the most expensive mixture's, pretraining of every expert included; its validation PSNR is "
+                      "recorded along the way (the single-expert PSNR-vs-time curve)",
+    },
+    "best_single_model": "the best on validation PSNR of every pretrained expert and every control",
+    "statistics": "per model: mean and 95% Student-t CI over the test views; per mixture and control: the paired "
+                  "per-view difference (mean, 95% CI, views won); a difference whose CI includes 0 is not significant",
+}
+
+
 def summarize_results(results: dict[str, Any]) -> dict[str, Any]:
     m = results["metrics"]
     out = {"psnr": m["psnr"]["mean"], "ssim": m["ssim"]["mean"], "lpips": m["lpips"]["mean"],
            "gflops_per_image": m["gflops_per_image"], "nonzero_parameters": m["nonzero_parameters"],
            "render_seconds_per_image": results["timings"]["render_seconds_per_image"]}
+    val = (results.get("validation") or {}).get("psnr") or {}
+    if val.get("mean") is not None:
+        out["val_psnr"] = val["mean"]
     for name, share in expert_shares(results).items():
         out[f"share_{name}"] = share
     return out

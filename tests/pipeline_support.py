@@ -32,8 +32,12 @@ def fake_train(ctx):
     ckpt = ctx.stage_dir / "field.pt"
     ckpt.write_text(json.dumps({"stage": ctx.spec.name, "inputs": sorted(ctx.inputs)}))
     seconds = float(steps) / 1000.0
-    return {"files": {"checkpoint": ckpt}, "training": {"start_step": 0, "steps_run": steps, "final_step": steps,
-                                                        "train_seconds": seconds}}
+    out = {"files": {"checkpoint": ckpt}, "training": {"start_step": 0, "steps_run": steps, "final_step": steps,
+                                                       "train_seconds": seconds}}
+    if ctx.spec.kind == "equal_time":  # a two-point curve, as the real stage records
+        out["curve"] = [{"step": 0, "cpu_seconds": 1.0, "wall_seconds": 1.0, "val_psnr": 29.0},
+                        {"step": steps, "cpu_seconds": 2.0, "wall_seconds": 2.0, "val_psnr": 30.0}]
+    return out
 
 
 def fake_psnr(model: str, key: str) -> float:
@@ -48,9 +52,12 @@ def fake_evaluate(ctx):
     model_dep = [d for d in ctx.spec.deps if d != "scene"][0]
     psnr = fake_psnr(ctx.config["model"], ctx.inputs[model_dep]["key"])
     k = int(ctx.config["model"][3:]) if ctx.config["model"].startswith("top") else 1
+    views = [psnr - 0.1, psnr, psnr + 0.1]  # per-view figures whose mean is psnr
     results = {
         "metrics": {"psnr": {"mean": psnr}, "ssim": {"mean": 0.9}, "lpips": {"mean": None},
                     "gflops_per_image": 0.1 * k, "nonzero_parameters": 1000 * k},
+        "per_image": [{"name": f"v{i}", "psnr": v} for i, v in enumerate(views)],
+        "validation": {"psnr": {"mean": psnr + 0.5}, "per_image": [{"name": f"r{i}", "psnr": v + 0.5} for i, v in enumerate(views)]},
         "timings": {"render_seconds_per_image": 0.01 * k},
         "cost": {"points_by_component_per_image": {"expert0.forward": 30.0 * k, "expert1.forward": 10.0 * k}},
         "budget": ctx.config["budget"],
@@ -74,7 +81,7 @@ def fast_report(ctx):
 
 
 FAKES = {"scene": fake_scene, "pretrain": fake_train, "finetune": fake_train, "baseline": fake_train,
-         "evaluate": fake_evaluate, "report": fast_report}
+         "restart": fake_train, "equal_time": fake_train, "evaluate": fake_evaluate, "report": fast_report}
 
 
 @pytest.fixture

@@ -34,7 +34,8 @@ def test_table_has_the_paper_shape():
     header = md.splitlines()[0]
     assert header == "| Metric | baseline | Top-1 | Top-2 | Ens |"
     rows = [line.split("|")[1].strip() for line in md.splitlines()[2:]]
-    assert rows[:6] == ["PSNR ↑", "SSIM ↑", "LPIPS ↓", "‖w‖₀ ↓", "GFLOPs/img ↓", "Time ↓ (own stage)"]
+    assert rows[:8] == ["PSNR ↑", "PSNR 95% CI (test views)", "val PSNR (selects)", "SSIM ↑", "LPIPS ↓", "‖w‖₀ ↓",
+                        "GFLOPs/img ↓", "Time ↓ (own stage)"]
     assert "n/a" in md  # LPIPS unavailable is shown, not invented
 
 
@@ -77,36 +78,45 @@ def test_report_files(tmp_path):
     assert files["psnr_vs_gflops"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def _job(lam, M, top1):
+def _job(lam, M, top1, val_top1=None):
     base_key = f"b{M}"
+    models = [_model("baseline", "baseline", 30.0, 2.0, 100.0, key=base_key),
+              _model("top1", "moe", top1, 2.5, 150.0, key=f"t{lam}{M}"),
+              _model("ensemble", "ensemble", 31.0, 5.0, 160.0, key=f"e{M}")]
+    vals = {"baseline": 30.0, "top1": top1 if val_top1 is None else val_top1, "ensemble": 31.0}
+    for m in models:
+        m["val_psnr"] = vals[m["label"]]
     return {"meta": {"lambda_aux": lam, "num_experts": M, "scene": "s"}, "run_id": f"r{lam}{M}",
-            "models": [_model("baseline", "baseline", 30.0, 2.0, 100.0, key=base_key),
-                       _model("top1", "moe", top1, 2.5, 150.0, key=f"t{lam}{M}"),
-                       _model("ensemble", "ensemble", 31.0, 5.0, 160.0, key=f"e{M}")],
+            "models": models,
             "stages": {"pretrain/expert0": {"cached": lam != 1e-4, "seconds": 10.0}, "finetune/top1": {"cached": False, "seconds": 5.0}}}
 
 
 def test_sweep_report_grid_and_cache_savings(tmp_path):
-    jobs = [_job(lam, M, 29.0 + i) for i, (lam, M) in enumerate([(1e-4, 3), (1e-4, 4), (1e-3, 3), (1e-3, 4)])]
+    # the last job is the best on the test views, the third on validation: the verdict follows validation
+    vals = [29.0, 30.0, 33.0, 31.0]
+    jobs = [_job(lam, M, 29.0 + i, vals[i]) for i, (lam, M) in enumerate([(1e-4, 3), (1e-4, 4), (1e-3, 3), (1e-3, 4)])]
     files = write_sweep_report(jobs, tmp_path)
     assert {"sweep_report", "psnr_lambda_M", "sweep_psnr_vs_gflops", "sweep_psnr_vs_time"} <= set(files)
     md = files["sweep_report"].read_text()
     assert "| λ \\ M | 3 | 4 |" in md
     assert "| 0.0001 | 29.00 (-1.00) | 30.00 (+0.00) |" in md and "| 0.001 | 31.00 (+1.00) | 32.00 (+2.00) |" in md
     assert "reused from the cache: 2 (their original runs took 20.0 s)" in md
-    assert "best gain +2.00 dB: Top-1 at M=4, λ=0.001" in md
+    assert "best validation gain +3.00 dB; on the test views +1.00 dB over baseline: Top-1 at M=3, λ=0.001" in md
 
 
-def test_the_best_single_expert_is_stated_too():
+def test_the_best_single_model_is_chosen_on_validation_and_stated():
     from pipelines.report import best_expert_sentence
 
-    # the extended baseline is the best single model here
-    assert best_expert_sentence(MODELS) == ("Against the best single expert (baseline, 30.00 dB): "
-                                            "Top-1 -0.50 dB, Top-2 +1.00 dB, Ens +1.50 dB.")
-    # a lower-resolution expert that beats the extended highest one becomes the reference
-    lucky = [_model("expert1", "expert", 30.5, 1.5, 60.0)] + MODELS
-    assert best_expert_sentence(lucky).startswith("Against the best single expert (expert1, 30.50 dB): Top-1 -1.00 dB")
-    assert best_expert_sentence([m for m in MODELS if m["role"] in ("expert", "baseline")]) is None
+    # no validation views: nothing is chosen (the test views would flatter the choice)
+    assert best_expert_sentence(MODELS).startswith("No validation views")
+    models = [dict(m, val_psnr=m["psnr"]) for m in MODELS]
+    assert best_expert_sentence(models) == ("Against the best single model on validation (baseline, val 30.00 dB, "
+                                            "test 30.00 dB): Top-1 -0.50 dB; Top-2 +1.00 dB; Ens +1.50 dB.")
+    # a lower-resolution expert that beats the extended highest one on validation becomes the reference
+    lucky = [dict(_model("expert1", "expert", 29.0, 1.5, 60.0), val_psnr=30.5)] + models
+    assert best_expert_sentence(lucky).startswith("Against the best single model on validation (expert1, val 30.50 dB, "
+                                                  "test 29.00 dB): Top-1 +0.50 dB")
+    assert best_expert_sentence([m for m in models if m["role"] in ("expert", "baseline")]) is None
 
 
 def test_an_expert_that_got_no_points_has_a_zero_share():

@@ -52,10 +52,13 @@ def test_a_sweep_trains_each_expert_once(base_cfg, tmp_path, fake_stages):
     pretrains = [c for c in fake_stages if c.startswith("pretrain/")]
     assert sorted(pretrains) == ["pretrain/expert0", "pretrain/expert1", "pretrain/expert2"]
     assert fake_stages.count("finetune/top1") == 4 and fake_stages.count("finetune/ensemble") == 2
-    assert fake_stages.count("baseline/extended") == 2
+    assert fake_stages.count("baseline/extended") == 2 and fake_stages.count("control/restart") == 2
+    # the equal-time control matches its job's mixtures' cost, which moves with lambda: one per job
+    assert fake_stages.count("control/equal_time") == 4
     pre, ft = base_cfg["train"]["pretrain"]["steps"], base_cfg["train"]["finetune"]["steps"]
-    # 3 experts + (2 k-values x 4 jobs) finetunes + 2 ensembles + 2 baselines
-    assert total_steps == 3 * pre + 8 * ft + 2 * ft + 2 * ft
+    # 3 experts + (2 k-values x 4 jobs) finetunes + 2 ensembles + 2 baselines + 2 restarts, and the
+    # fake equal-time stage "trains" its config's (pretrain) steps in each of the 4 jobs
+    assert total_steps == 3 * pre + 8 * ft + 2 * ft + 2 * ft + 2 * ft + 4 * pre
 
 
 def test_run_stage_is_idempotent_and_serialisable(base_cfg, tmp_path, fake_stages):

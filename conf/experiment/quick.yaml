@@ -1,13 +1,13 @@
 # @package _global_
 # The README main job: a built-in scene, M=3 dense experts, Top-1, Top-2, the ensemble and
-# the extended baseline, sized to finish in about 15 minutes on 2 CPU cores.
+# the three single-expert controls (baseline, restart, equal-time), sized to finish in about 15 minutes on 2 CPU cores.
 defaults:
   - override /scene: diffuse
 data:
   resolution: 100
   num_train: 100
-  num_val: 0
-  num_test: 10
+  num_val: 20                 # validation views: what selects (the best single model, a sweep's objective)
+  num_test: 50                # every test view of the built-in scenes: the CI over views needs them
 expert:
   kwargs:
     num_voxels: 110592        # 48^3 -> 61^3 -> 76^3 for M=3 (factors 1, 2, 4)

@@ -6,7 +6,7 @@ threads: 1                    # tests share two cores
 data:
   resolution: 16
   num_train: 4
-  num_val: 0
+  num_val: 2
   num_test: 2
   supersample: 1
 expert:
