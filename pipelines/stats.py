@@ -10,7 +10,7 @@ deviation s (ddof 1).  The views of one scene are not independent draws from all
 scenes; the interval says how much the figure would move with other views of the same
 scene, not with another scene -- the seeds and the three built-in scenes say that.
 
-Pure Python + scipy's t quantile (no torch): the report and the API both read it.
+Pure Python (no torch, no scipy): the report and the API both read it.
 """
 
 from __future__ import annotations
@@ -23,10 +23,39 @@ LEVEL = 0.95
 
 
 def t_quantile(df: int, level: float = LEVEL) -> float:
-    """The two-sided Student-t critical value: P(|T_df| <= t) = level."""
-    from scipy.stats import t
+    """The two-sided Student-t critical value: P(|T_df| <= t) = level.
 
-    return float(t.ppf(0.5 + level / 2.0, df))
+    Closed forms for df 1 and 2; otherwise Newton's method on the t CDF, which is integrated
+    from the density by Simpson's rule (the density is smooth and the root lies below 13 for
+    df >= 3 at any level up to 0.999, so 2000 panels give far more digits than a report
+    prints).  No scipy: importing scipy.stats costs seconds, this costs milliseconds."""
+    if df < 1:
+        raise ValueError(f"t quantile needs df >= 1, got {df}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    p = 0.5 + level / 2.0
+    if df == 1:
+        return math.tan(math.pi * (p - 0.5))
+    if df == 2:
+        return (2 * p - 1) * math.sqrt(2.0 / (4 * p * (1 - p)))
+    log_norm = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+
+    def pdf(x: float) -> float:
+        return math.exp(log_norm - (df + 1) / 2 * math.log1p(x * x / df))
+
+    def cdf_above_half(x: float, panels: int = 2000) -> float:  # P(0 <= T <= x), Simpson's rule
+        h = x / panels
+        total = pdf(0.0) + pdf(x) + sum((4 if i % 2 else 2) * pdf(i * h) for i in range(1, panels))
+        return total * h / 3
+
+    z = statistics.NormalDist().inv_cdf(p)
+    x = z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)  # Cornish-Fisher start
+    for _ in range(30):
+        step = (cdf_above_half(x) - (p - 0.5)) / pdf(x)
+        x -= step
+        if abs(step) < 1e-12 * max(1.0, x):
+            break
+    return x
 
 
 def _finite(values: Sequence[float | None]) -> list[float]:

@@ -6,6 +6,7 @@ import json
 import math
 
 import pytest
+from pipeline_support import fake_stages  # noqa: F401  (fixture)
 
 from pipelines import stats
 from pipelines.config import ConfigValidationError, compose_config
@@ -25,6 +26,9 @@ def test_mean_and_ci_by_hand():
     assert ci["half_width"] == pytest.approx(2.054, abs=1e-3)
     assert ci["ci_low"] == pytest.approx(2.5 - 2.054, abs=1e-3) and ci["ci_high"] == pytest.approx(2.5 + 2.054, abs=1e-3)
     assert stats.mean_ci([3.0])["ci_low"] is None  # one view has no interval
+    # t quantiles of a table (3 decimals): 2 degrees of freedom (3 seeds), 49 (50 test views)
+    assert stats.t_quantile(2) == pytest.approx(4.303, abs=1e-3) and stats.t_quantile(49) == pytest.approx(2.010, abs=1e-3)
+    assert stats.t_quantile(9, 0.99) == pytest.approx(3.250, abs=1e-3)
     assert stats.mean_ci([None, float("nan")])["n"] == 0
 
 
@@ -212,3 +216,39 @@ def test_controls_optimizer_and_lr_state(tiny, tmp_path, monkeypatch):
     assert set(results["protocol"]["comparison"]["controls"]) == {"baseline", "restart", "equal_time"}
     models = {m["label"]: m for m in outputs["report"]["models"]}
     assert models["equal_time"]["curve"] == curve and models["restart"]["val_psnr"] is not None
+
+
+# ---- seeds -----------------------------------------------------------------------------------------------------
+def test_seeds_repeat_the_pipeline_and_report_the_spread(tmp_path, fake_stages):
+    from pipelines.run import run_seeds
+
+    configs = [compose_config(["experiment=tiny", "tracking=off", f"workdir={tmp_path}", f"seed={s}"]) for s in (0, 1, 2)]
+    out = run_seeds(configs, tmp_path / "hydra")
+    assert [s["meta"]["seed"] for s in out["summaries"]] == [0, 1, 2]
+    # every training stage is re-seeded (its key moves), the scene is shared
+    keys = [{n: st["key"] for n, st in s["stages"].items()} for s in out["summaries"]]
+    assert keys[0]["scene"] == keys[1]["scene"] == keys[2]["scene"]
+    assert len({k["pretrain/expert0"] for k in keys}) == 3 and len({k["control/restart"] for k in keys}) == 3
+    table = out["table"]
+    assert table["seeds"] == [0, 1, 2] and table["models"]["baseline"]["psnr"]["n"] == 3
+    psnrs = [next(m["psnr"] for m in s["models"] if m["label"] == "top1") for s in out["summaries"]]
+    assert table["models"]["top1"]["psnr"]["mean"] == pytest.approx(sum(psnrs) / 3)
+    assert table["gains"]["top1"]["seeds"] == 3 and len(table["gains"]["top1"]["means"]) == 3
+    md = (tmp_path / "hydra" / "seeds_report.md").read_text()
+    assert "Seeds 0, 1, 2 (3 pipelines)" in md and "| Top-1 |" in md and "seeds with a significant gain" in md
+
+
+def test_a_multirun_over_seed_gets_the_across_seed_table(tmp_path):
+    from pipelines.report import write_sweep_report
+
+    def job(seed, gain):
+        models = [_m("baseline", "baseline", 30.0, 30.0), _m("restart", "control", 29.0, 29.5),
+                  _m("top2", "moe", 30.0 + gain, 30.0 + gain)]
+        return {"meta": {"lambda_aux": 1e-3, "num_experts": 3, "scene": "diffuse", "family": "dense", "top_k": [2], "seed": seed},
+                "models": models, "run_id": f"r{seed}", "stages": {}}
+
+    md = write_sweep_report([job(0, 0.2), job(1, 0.4), job(2, 0.6)], tmp_path)["sweep_report"].read_text()
+    assert "## Across seeds" in md and "Seeds 0, 1, 2" in md
+    # the gain over the best control (the baseline on validation) is +0.40 ± 0.20 across the seeds; each
+    # seed's own per-view CI is above 0 (the views move together here), so 3 of 3 are significant
+    assert "| Top-2 | +0.40 ± 0.20 |" in md and "| 3/3 |" in md
