@@ -14,7 +14,7 @@ Layout of a composed config (``conf/config.yaml`` lists the defaults)::
     train:    pretrain / finetune TrainConfig fields
     eval:     EvalConfig fields (+ whether to evaluate each pretrained expert)
     tracking: MLflow store
-    workdir, cache, seed, threads, progress, baseline, name, controls, equal_time_eval_steps, seeds
+    workdir, cache, seed, threads, progress, baseline, name, controls, equal_time_eval_steps, seeds, jobs
 
 Validation happens in two places: OmegaConf rejects unknown keys and wrong types while
 composing (the schema is the dataclasses below), and :func:`validate` checks what a type
@@ -184,6 +184,8 @@ class PipelineConf:
     equal_time_eval_steps: Optional[int] = None
     # repeat the whole pipeline once per seed (``seeds=[0,1,2]``); None: the one ``seed``
     seeds: Optional[List[int]] = None
+    # stages run at once on worker processes (1: in this process, one after another)
+    jobs: int = 1
 
 
 CONTROLS = ("baseline", "restart", "equal_time")
@@ -426,6 +428,8 @@ def _validate_protocol(cfg: dict) -> None:
     if "equal_time" in controls and "baseline" not in controls:
         raise ConfigValidationError("controls", "equal_time continues the baseline's run: list baseline too")
     cfg["controls"] = [c for c in CONTROLS if c in controls]
+    if int(cfg.get("jobs") or 1) < 1:
+        raise ConfigValidationError("jobs", f"must be >= 1, got {cfg.get('jobs')}")
     every = cfg.get("equal_time_eval_steps")
     if every is not None and every < 1:
         raise ConfigValidationError("equal_time_eval_steps", f"must be >= 1, got {every}")

@@ -174,3 +174,27 @@ def test_a_run_left_running_by_a_dead_process_is_marked_failed(base_cfg, tmp_pat
     run_stage(spec, {}, tmp_path, tracking)
     run = MlflowClient(tracking["uri"]).get_run(stale)
     assert run.info.status == "FAILED" and "died" in run.data.tags["failure_reason"]
+
+
+def test_stages_on_two_worker_processes_give_the_same_pipeline(base_cfg, tmp_path, fake_stages, monkeypatch):
+    import pipelines.run as run
+
+    monkeypatch.setattr(run, "MP_START_METHOD", "fork")  # the workers inherit the injected fake stages
+    serial = run_pipeline(_cfg(base_cfg, tmp_path / "serial"))
+    cfg = _cfg(base_cfg, tmp_path / "parallel")
+    cfg["jobs"] = 2
+    parallel = run_pipeline(cfg)
+    assert set(parallel["stages"]) == set(serial["stages"])
+    assert all(not s["cached"] for s in parallel["stages"].values())
+    assert {n: s["key"] for n, s in parallel["stages"].items()} == {n: s["key"] for n, s in serial["stages"].items()}
+    # the same models and figures (the measured CPU seconds aside)
+    figures = ("label", "role", "psnr", "val_psnr", "test_psnr_per_view", "val_psnr_per_view", "key")
+    strip = lambda ms: [{k: m[k] for k in figures} for m in ms]  # noqa: E731
+    assert strip(parallel["models"]) == strip(serial["models"])
+    # a failing stage in a worker fails the pipeline with the stage's name and reason
+    with override_stages({"restart": _boom}):
+        cfg2 = _cfg(base_cfg, tmp_path / "failing")
+        cfg2["jobs"] = 2
+        with pytest.raises(StageFailed, match="control/restart.*out of luck at step 1") as info:
+            run_pipeline(cfg2)
+    assert info.value.stage == "control/restart"

@@ -3,6 +3,10 @@
 # the three single-expert controls (baseline, restart, equal-time), sized to finish in about 15 minutes on 2 CPU cores.
 defaults:
   - override /scene: diffuse
+# two stages at once, one torch thread each: on two shared cores one stage's two threads spend
+# much of their time waiting for each other; and every stage's CPU seconds are then at the same
+# thread count, which the equal-time control compares
+jobs: 2
 data:
   resolution: 100
   num_train: 100
