@@ -171,6 +171,7 @@ def time_to_match(mixture: dict[str, Any], models: list[dict[str, Any]]) -> dict
         out.update(matched=False, cpu_seconds=None, extra_cpu_seconds=None, ratio=None)
     else:
         out.update(matched=True, cpu_seconds=hit["cpu_seconds"], wall_seconds=hit.get("wall_seconds"), step=hit["step"],
+                   at_start=hit is curve[0],
                    extra_cpu_seconds=hit["cpu_seconds"] - cpu if cpu is not None else None,
                    ratio=hit["cpu_seconds"] / cpu if cpu else None)
     return out
@@ -372,10 +373,10 @@ def comparison_sentences(rows: list[dict[str, Any]]) -> list[str]:
         t = r.get("time_to_match")
         if t:
             if t["matched"]:
-                more = (f"{t['extra_cpu_seconds']:+.0f} CPU s ({t['ratio']:.2f}x the mixture's {t['mixture_cpu_seconds']:.0f} s)"
-                        if t.get("extra_cpu_seconds") is not None else "")
+                rel = (f", {t['ratio']:.2f}x the mixture's {t['mixture_cpu_seconds']:.0f} CPU s" if t.get("ratio") is not None else "")
+                first = " (the baseline's end, where the equal-time run starts, was already there)" if t.get("at_start") else ""
                 out.append(f"{name}: the single expert reached its validation PSNR ({t['mixture_val_psnr']:.2f} dB) after "
-                           f"{t['cpu_seconds']:.0f} CPU s of training, {more}.")
+                           f"{t['cpu_seconds']:.0f} CPU s of training{rel}{first}.")
             else:
                 out.append(f"{name}: the single expert never reached its validation PSNR ({t['mixture_val_psnr']:.2f} dB) within "
                            f"the budget of {t['budget_cpu_seconds']:.0f} CPU s (best {t['best_single_val_psnr']:.2f} dB).")

@@ -48,6 +48,8 @@ def test_two_by_two_sweep_through_the_cli(tmp_path, mlflow_template):
     assert [len(stage_runs(f"pretrain/expert{i}")) for i in range(3)] == [1, 1, 1]
     assert len(stage_runs("finetune/top1")) == 4
     assert len(stage_runs("finetune/ensemble")) == 2 and len(stage_runs("baseline/extended")) == 2
+    # the restart control does not depend on lambda either; the equal-time control matches each job's mixtures
+    assert len(stage_runs("control/restart")) == 2 and len(stage_runs("control/equal_time")) == 4
     assert client.search_runs([exp], filter_string="attributes.status = 'RUNNING'") == []
 
     sweep_dir = Path(sweep.data.tags["moenerf.sweep_dir"])
@@ -55,8 +57,11 @@ def test_two_by_two_sweep_through_the_cli(tmp_path, mlflow_template):
     assert len(summaries) == 4
     pre = summaries[0]["plan"]["stages"][1]["config"]["train"]["steps"]
     ft = [s for s in summaries[0]["plan"]["stages"] if s["name"] == "finetune/top1"][0]["config"]["train"]["steps"]
-    # optimisation steps actually executed over the whole sweep
-    assert sum(steps_executed(s) for s in summaries) == 3 * pre + 4 * ft + 2 * ft + 2 * ft
+    # optimisation steps actually executed over the whole sweep: the equal-time runs' steps follow the
+    # CPU seconds the mixtures took, so they are read, not predicted
+    equal_time = sum(int(s["stages"]["control/equal_time"]["steps_run"] or 0) for s in summaries)
+    assert equal_time > 0
+    assert sum(steps_executed(s) for s in summaries) == 3 * pre + 4 * ft + 2 * ft + 2 * ft + 2 * ft + equal_time
 
     assert (sweep_dir / "sweep_report.md").is_file() and (sweep_dir / "psnr_lambda_M.png").is_file()
     artifacts = {a.path for a in client.list_artifacts(sweep.info.run_id, "report")}
@@ -86,5 +91,8 @@ def test_jobs_sharing_a_process_do_not_leak_state(tmp_path, mlflow_template):
     assert torch.get_num_threads() == threads
     again = run_pipeline(job_a)
     assert mlflow.active_run() is None
-    assert [(m["label"], m["psnr"]) for m in again["models"]] == [(m["label"], m["psnr"]) for m in first["models"]]
+    # the equal-time control trains for as long as the mixtures took in CPU seconds, a measurement:
+    # it is the one model that is not a function of the config alone
+    same = lambda s: [(m["label"], m["psnr"]) for m in s["models"] if m["label"] != "equal_time"]  # noqa: E731
+    assert same(again) == same(first)
     assert again["run_id"] != first["run_id"]
