@@ -447,7 +447,7 @@ def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
     _prepare(ctx)
     cfg = ctx.config
     scene = _scene(ctx)
-    baseline = ctx.inputs[next(d for d in ctx.spec.deps if ctx.inputs[d].get("kind") == "baseline")]
+    baseline = ctx.inputs[_baseline_dep(ctx)]
     top = ctx.inputs[ctx.dep_of_kind("pretrain")[-1]]
     budget = moe_cpu_budget(ctx.inputs)
     start_cpu = float(top.get("cpu_seconds") or 0.0) + float(baseline.get("cpu_seconds") or 0.0)
@@ -460,9 +460,9 @@ def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
     curve_path = ctx.stage_dir / "curve.json"
     if not state.is_file() or not curve_path.is_file():
         tmp = state.with_suffix(".copy")
-        shutil.copyfile(ctx.file(BASELINE_DEP(ctx), "training_state"), tmp)
+        shutil.copyfile(ctx.file(_baseline_dep(ctx), "training_state"), tmp)
         tmp.replace(state)
-        field, saved = load_checkpoint(ctx.file(BASELINE_DEP(ctx), "checkpoint"))
+        field, saved = load_checkpoint(ctx.file(_baseline_dep(ctx), "checkpoint"))
         step = int(baseline["training"]["final_step"])
         val = validation_metrics(field, scene, cfg["eval"], saved.get("occupancy"))
         curve = [{"step": step, "cpu_seconds": start_cpu, "wall_seconds": start_wall,
@@ -470,7 +470,7 @@ def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
         _write_json(curve_path, curve)
     curve = json.loads(curve_path.read_text())
     step = int(curve[-1]["step"])
-    field, _ = load_checkpoint(ctx.file(BASELINE_DEP(ctx), "checkpoint"))  # train_field resumes the state in the stage folder
+    field, _ = load_checkpoint(ctx.file(_baseline_dep(ctx), "checkpoint"))  # train_field resumes the state in the stage folder
     res = None
     while curve[-1]["cpu_seconds"] < budget["cpu_seconds"]:
         remaining = budget["cpu_seconds"] - curve[-1]["cpu_seconds"]
@@ -505,7 +505,7 @@ def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
     return out
 
 
-def BASELINE_DEP(ctx: StageContext) -> str:  # noqa: N802  (reads as the constant it stands for)
+def _baseline_dep(ctx: StageContext) -> str:
     return next(d for d in ctx.spec.deps if ctx.inputs[d].get("kind") == "baseline")
 
 
