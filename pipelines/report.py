@@ -674,9 +674,10 @@ def seeds_table(jobs: list[dict[str, Any]]) -> dict[str, Any]:
     for j in jobs:
         for row in comparisons(j["models"]):
             d = row.get("vs_best_control")
-            g = gains.setdefault(row["label"], {"means": [], "significant": 0, "seeds": 0, "against": [], "ci": []})
+            g = gains.setdefault(row["label"], {"means": [], "significant": 0, "seeds": 0, "against": [], "ci": [], "match": []})
             g["seeds"] += 1
             g["against"].append(row.get("best_control"))
+            g["match"].append(row.get("time_to_match"))
             if d and d.get("mean") is not None:
                 g["means"].append(d["mean"])
                 g["ci"].append([d.get("ci_low"), d.get("ci_high")])
@@ -695,12 +696,22 @@ def seeds_markdown(table: dict[str, Any]) -> str:
         lines.append(f"| {display_name(label)} | {_pm(p)} | {_pm(v)} | {_fmt(p['min'])} | {_fmt(p['max'])} |")
     if table["gains"]:
         lines += ["", "| mixture | gain over the best control, mean ± std across seeds | per seed [95% CI over views] | "
-                      "seeds with a significant gain |", "|---|---:|---|---:|"]
+                      "seeds with a significant gain | single expert reached its val PSNR (CPU s, x the mixture's) |",
+                  "|---|---:|---|---:|---|"]
         for label, g in table["gains"].items():
             per = "; ".join(f"{m:+.2f} [{c[0]:+.2f}, {c[1]:+.2f}] vs {display_name(a or '?')}" if c[0] is not None else f"{m:+.2f}"
                             for m, c, a in zip(g["means"], g["ci"], g["against"]))
-            lines.append(f"| {display_name(label)} | {_pm(g['across'], signed=True)} | {per} | {g['significant']}/{g['seeds']} |")
+            match = "; ".join(_match_words(t) for t in g.get("match") or [])
+            lines.append(f"| {display_name(label)} | {_pm(g['across'], signed=True)} | {per} | {g['significant']}/{g['seeds']} | {match} |")
     return "\n".join(lines)
+
+
+def _match_words(t: dict[str, Any] | None) -> str:
+    if not t:
+        return "n/a"
+    if not t["matched"]:
+        return f"never within {t['budget_cpu_seconds']:.0f} s"
+    return f"{t['cpu_seconds']:.0f} s ({t['ratio']:.2f}x)" if t.get("ratio") is not None else f"{t['cpu_seconds']:.0f} s"
 
 
 def _pm(s: dict[str, Any], signed: bool = False) -> str:
