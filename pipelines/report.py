@@ -674,7 +674,8 @@ def seeds_table(jobs: list[dict[str, Any]]) -> dict[str, Any]:
     for j in jobs:
         for row in comparisons(j["models"]):
             d = row.get("vs_best_control")
-            g = gains.setdefault(row["label"], {"means": [], "significant": 0, "seeds": 0, "against": [], "ci": [], "match": []})
+            g = gains.setdefault(row["label"], {"means": [], "significant": 0, "losses": 0, "seeds": 0, "against": [], "ci": [],
+                                                "match": []})
             g["seeds"] += 1
             g["against"].append(row.get("best_control"))
             g["match"].append(row.get("time_to_match"))
@@ -682,6 +683,7 @@ def seeds_table(jobs: list[dict[str, Any]]) -> dict[str, Any]:
                 g["means"].append(d["mean"])
                 g["ci"].append([d.get("ci_low"), d.get("ci_high")])
                 g["significant"] += int(bool(d.get("significant")) and d["mean"] > 0)
+                g["losses"] += int(bool(d.get("significant")) and d["mean"] < 0)
     for g in gains.values():
         g["across"] = stats.across_seeds(g["means"])
     return {"seeds": [j["meta"].get("seed") for j in jobs], "models": models, "gains": gains}
@@ -752,7 +754,9 @@ def seeds_summary_text(table: dict[str, Any]) -> str:
     for label, m in table["models"].items():
         lines.append(f"  {display_name(label):<10} test {_pm(m['psnr'])}  val {_pm(m['val_psnr'])}")
     for label, g in table["gains"].items():
-        words = "significant in every seed" if g["significant"] == g["seeds"] else (
-            f"not significant in {g['seeds'] - g['significant']} of {g['seeds']} seeds")
+        n, gain, loss = g["seeds"], g["significant"], g["losses"]
+        words = ", ".join(w for w in (f"significant gain in {gain} of {n} seeds" if gain else "",
+                                      f"significant loss in {loss} of {n} seeds" if loss else "",
+                                      f"not significant in {n - gain - loss} of {n} seeds" if n - gain - loss else "") if w)
         lines.append(f"  {display_name(label)} over the best control: {_pm(g['across'], signed=True)} dB ({words})")
     return "\n".join(lines)
