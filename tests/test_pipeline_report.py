@@ -68,13 +68,19 @@ def test_pareto_front_keeps_the_non_dominated_points():
 
 @pytest.mark.slow
 def test_report_files(tmp_path):
-    files = write_report(MODELS, {"scene": "diffuse", "family": "dense", "num_experts": 2, "lambda_aux": 1e-3}, tmp_path)
+    # validation PSNR and CPU seconds for the PSNR-vs-time plot, with the equal-time control's curve under it
+    curve = [{"step": 10, "cpu_seconds": 100.0, "wall_seconds": 90.0, "val_psnr": 29.8},
+             {"step": 20, "cpu_seconds": 200.0, "wall_seconds": 180.0, "val_psnr": 30.4}]
+    equal = dict(_model("equal_time", "control", 30.3, 2.0, 180.0), curve=curve)
+    models = [dict(m, val_psnr=m["psnr"] + 0.1, total_cpu_seconds=m["total_train_seconds"] * 1.5) for m in MODELS + [equal]]
+    files = write_report(models, {"scene": "diffuse", "family": "dense", "num_experts": 2, "lambda_aux": 1e-3}, tmp_path)
     assert {"report", "report_json", "psnr_vs_gflops", "psnr_vs_time", "expert_share"} <= set(files)
     for path in files.values():
         assert path.is_file() and path.stat().st_size > 0
     md = files["report"].read_text()
     assert "## What each dB costs" in md and "no gain" in md and "budget of baseline" in md
     assert "![psnr_vs_time](psnr_vs_time.png)" in md
+    assert "| 20 | 200 | 180 | 30.40 |" in md  # the curve's points, CPU and wall seconds
     assert files["psnr_vs_gflops"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
