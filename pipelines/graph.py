@@ -20,26 +20,22 @@ cache serves one for the other.  The pretrain config holds only that expert's ow
 (family, kwargs, its capacity factor, training) -- never M or lambda -- so a lambda sweep
 pretrains each expert once and M=3 reuses the first three experts of M=5.
 
-**Code version** (:func:`code_version`): ``moenerf.__version__`` plus a hash of the source
-files that decide what a stage computes (``moenerf/**/*.py`` and ``pipelines/stages.py``).
-Reports and tracking code are not part of it, so editing them does not retrain anything.
-``MOENERF_CODE_VERSION`` overrides it (e.g. a deployment that pins one image tag).
+**Code version** (:func:`pipelines.code_version.code_version`): ``moenerf.__version__`` plus a
+hash of the source of every module the stage runner imports (found by reading the sources, not a
+list to remember).  Reports and tracking code are not part of it, so editing them does not
+retrain anything.  ``MOENERF_CODE_VERSION`` overrides it (e.g. a deployment that pins one image tag).
 """
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
-import os
-import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-KEY_SOURCES = ("moenerf/**/*.py", "pipelines/stages.py")
-REPORT_SOURCES = ("pipelines/report.py", "pipelines/stats.py")
+from pipelines.code_version import code_version, report_code_version
+
 SCENE, REPORT = "scene", "report"
 BASELINE = "baseline/extended"
 RESTART = "control/restart"
@@ -113,39 +109,6 @@ def _sha(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()).hexdigest()
 
 
-@functools.lru_cache(maxsize=None)
-def _source_hash(root: str, patterns: tuple[str, ...] = KEY_SOURCES) -> str:
-    h = hashlib.sha256()
-    base = Path(root)
-    files = sorted({p for pattern in patterns for p in base.glob(pattern) if p.is_file()})
-    for p in files:
-        h.update(p.relative_to(base).as_posix().encode())
-        h.update(b"\0")
-        h.update(p.read_bytes())
-    return h.hexdigest()[:16]
-
-
-def _package_version() -> str:
-    text = (ROOT / "moenerf" / "__init__.py").read_text(errors="replace") if (ROOT / "moenerf" / "__init__.py").is_file() else ""
-    m = re.search(r"""__version__\s*=\s*["']([^"']+)["']""", text)
-    return m.group(1) if m else "0"
-
-
-def code_version() -> str:
-    """``<moenerf version>+<hash of the stage-relevant sources>`` (see the module docstring)."""
-    pinned = os.environ.get("MOENERF_CODE_VERSION")
-    if pinned:
-        return pinned
-    return f"{_package_version()}+{_source_hash(str(ROOT))}"
-
-
-def report_code_version() -> str:
-    """A hash of ``pipelines/report.py``: part of the report stage's config, so a changed report
-    is rewritten on the next run while every training and evaluation stage stays cached (the
-    report module is not in :func:`code_version`, which keys every stage)."""
-    return _source_hash(str(ROOT), REPORT_SOURCES)
-
-
 # training settings that change how a stage reports, not what it computes: a stage run with
 # another checkpoint or logging interval is the same stage (checked: a dense expert trained with
 # checkpoints every 50 or every 1000 steps ends bit-identical)
@@ -187,7 +150,7 @@ def model_label_for_k(k: int) -> str:
 def build_plan(cfg: dict[str, Any]) -> Plan:
     """The stages a composed config (``pipelines.config.compose_config``) asks for.  The config
     is validated and normalised first (idempotent), so a JSON request's dict works too."""
-    from pipelines.config import validate
+    from pipelines.config import moe_stage_options, validate
 
     cfg = validate(cfg)
     version = code_version()
@@ -223,7 +186,8 @@ def build_plan(cfg: dict[str, Any]) -> Plan:
                     "train": pre_train, "load": load}, [SCENE])
         experts.append(spec.name)
 
-    moe_common = _no_none({k: moe.get(k) for k in ("weights", "normalizer", "combine", "renormalize")})
+    # every other MoEConfig option that is set (None: the core's default, out of the key)
+    moe_common = moe_stage_options(moe, ensemble=False)
     trained: list[tuple[str, str, dict[str, Any]]] = []  # (label, training stage, budget)
     pre_steps = int(pre_train["steps"])
     ft_steps = int(ft_train["steps"])
@@ -240,7 +204,7 @@ def build_plan(cfg: dict[str, Any]) -> Plan:
         # the ensemble has no gate: lambda, the gate and the aux-loss options do not apply, so they
         # stay out of its config (and key) -- a lambda sweep finetunes one ensemble
         mcfg = {"top_k": M, "ensemble": True, "lambda_aux": 0.0,
-                **_no_none({"combine": moe.get("combine")}), "filter": moe.get("filter") or {}}
+                **moe_stage_options(moe, ensemble=True), "filter": moe.get("filter") or {}}
         spec = add("finetune/ensemble", "finetune", {"moe": mcfg, "num_experts": M, "train": ft_train, "load": load},
                    [SCENE, *experts])
         trained.append(("ensemble", spec.name, moe_budget))
