@@ -536,11 +536,11 @@ def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
     training = ctx.inputs[model_dep].get("training")
     extra = {"model": cfg["model"], "budget": cfg["budget"], "training": training,
              "stage": {"name": ctx.spec.name, "key": ctx.spec.key, "model_stage": model_dep, "model_key": ctx.inputs[model_dep]["key"]}}
-    # validation first: evaluate_field leaves the field as it found it, and selection reads these
-    validation = validation_metrics(field, scene, cfg["eval"], saved.get("occupancy"))
-    extra["validation"] = validation
-    results = evaluate_field(field, scene, eval_cfg, ctx.stage_dir, extra=extra, occupancy=saved.get("occupancy"))
+    evaluate_field(field, scene, eval_cfg, ctx.stage_dir, extra=extra, occupancy=saved.get("occupancy"))
     results = json.loads((ctx.stage_dir / "results.json").read_text())  # as written (plain JSON types)
+    # the validation views (what selection reads) go into the same file; rendering is deterministic,
+    # so their order after the test views changes nothing
+    results["validation"] = validation_metrics(field, scene, cfg["eval"], saved.get("occupancy"))
     results["protocol"]["comparison"] = COMPARISON_PROTOCOL
     _write_json(ctx.stage_dir / "results.json", results)
     summary = summarize_results(results)
