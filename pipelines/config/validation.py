@@ -15,7 +15,7 @@ from typing import Any
 from moenerf.config import ConfigError, EvalConfig, MoEConfig, TrainConfig
 from pipelines.config.catalog import known_families
 from pipelines.config.errors import ConfigValidationError, translate_error
-from pipelines.config.schema import PipelineConf
+from pipelines.config.schema import CONTROLS, PipelineConf
 
 SCENE_KINDS = ("simulated", "dataset")
 
@@ -68,8 +68,29 @@ def validate(cfg: dict) -> dict:
         raise ConfigValidationError("data.downscale", f"must be >= 1, got {cfg['data']['downscale']}")
     if cfg["threads"] < 0:
         raise ConfigValidationError("threads", f"must be >= 0, got {cfg['threads']}")
+    _validate_protocol(cfg)
     cfg["workdir"] = str(Path(cfg["workdir"]).expanduser().resolve())
     return cfg
+
+
+def _validate_protocol(cfg: dict) -> None:
+    controls = list(CONTROLS) if cfg.get("controls") is None else list(cfg["controls"])
+    unknown = [c for c in controls if c not in CONTROLS]
+    if unknown:
+        raise ConfigValidationError("controls", f"unknown control {unknown[0]!r}; known: {', '.join(CONTROLS)}")
+    if not cfg.get("baseline", True):  # the older switch: no extended baseline, hence no equal-time run either
+        controls = [c for c in controls if c not in ("baseline", "equal_time")]
+    if "equal_time" in controls and "baseline" not in controls:
+        raise ConfigValidationError("controls", "equal_time continues the baseline's run: list baseline too")
+    cfg["controls"] = [c for c in CONTROLS if c in controls]
+    if int(cfg.get("jobs") or 1) < 1:
+        raise ConfigValidationError("jobs", f"must be >= 1, got {cfg.get('jobs')}")
+    every = cfg.get("equal_time_eval_steps")
+    if every is not None and every < 1:
+        raise ConfigValidationError("equal_time_eval_steps", f"must be >= 1, got {every}")
+    seeds = cfg.get("seeds")
+    if seeds is not None and (not seeds or len(set(seeds)) != len(seeds)):
+        raise ConfigValidationError("seeds", f"must be a non-empty list of distinct seeds, got {seeds}")
 
 
 def _fields(cls: type) -> set[str]:
