@@ -104,8 +104,7 @@ def evaluate_field(
         occupancy = OccupancyGrid.from_state_dict(occupancy)
     if occupancy is None:
         occupancy = build_eval_occupancy(field, settings, cfg.occupancy_resolution)
-    if hasattr(field, "reset_routing_stats"):  # a mixture: share of points per expert over the renders
-        field.reset_routing_stats()
+    field.begin_evaluation()
     origins_all, dirs_all = split.rays()
     per_image: list[dict[str, Any]] = []
     meter = FlopMeter()
@@ -138,7 +137,9 @@ def evaluate_field(
 
     nonzero = count_nonzero(field)
     flops = meter.summary()
-    mixture = _mixture_report(field, origins_all[:n_views], dirs_all[:n_views], settings, occupancy, cfg.chunk)
+    # what the field adds on its own (a mixture: routing shares, pruned ||w||_0): Field.extra_results
+    rays = (origins_all[:n_views].reshape(-1, 3).to(device), dirs_all[:n_views].reshape(-1, 3).to(device))
+    field_extra = field.extra_results(rays, settings, occupancy, cfg.chunk)
     results: dict[str, Any] = {
         "moenerf_version": moenerf.__version__,
         "evaluated_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -160,6 +161,7 @@ def evaluate_field(
         "per_image": per_image,
         "cost": {"flops_by_component_per_image": {k: v["flops"] / max(n_views, 1) for k, v in flops["by_component"].items()},
                  "points_by_component_per_image": {k: v["points"] / max(n_views, 1) for k, v in flops["by_component"].items()},
+                 "flops_share_by_part": flops_share_by_part(flops),
                  "parameters_by_tensor": nonzero.get("by_tensor", {})},
         "timings": {"render_seconds": render_seconds, "render_seconds_per_image": render_seconds / max(n_views, 1)},
         "protocol": {
@@ -171,9 +173,11 @@ def evaluate_field(
         "environment": {"torch": torch.__version__, "python": platform.python_version(), "threads": torch.get_num_threads(),
                         "device": str(device)},
     }
-    if mixture is not None:
-        results["moe"] = mixture
-        results["metrics"]["nonzero_parameters_reachable"] = mixture["pruning"]["nonzero_after"]
+    for section, value in field_extra.items():
+        if section == "metrics":
+            results["metrics"].update(value)
+        else:
+            results[section] = value
     if extra:
         results.update(extra)
     if out_dir is not None:
@@ -184,19 +188,16 @@ def evaluate_field(
     return results
 
 
-def _mixture_report(field, origins, dirs, settings, occupancy, chunk) -> dict[str, Any] | None:
-    """Routing statistics and ||w||_0 after pruning grid entries no routed test point reads
-    (on a copy: pruning is in place).  None for a field that is not a mixture."""
-    if not hasattr(field, "routing_stats"):
-        return None
-    import copy
-
-    from moenerf.moe import prune_unread
-
-    routing = field.routing_stats()
-    pruned = prune_unread(copy.deepcopy(field), (origins.reshape(-1, 3), dirs.reshape(-1, 3)), settings,
-                          occupancy=occupancy, chunk=chunk)
-    return {"routing": routing, "pruning": pruned}
+def flops_share_by_part(flops: dict[str, Any]) -> dict[str, float]:
+    """Share of the total FLOPs per part of the field: cost components grouped by the name
+    before the first dot (``expert0.forward`` and ``expert0.density`` are ``expert0``; a mixture's
+    ``filter`` and ``gate`` are parts of their own).  Sums to 1 (empty for no FLOPs)."""
+    total = float(flops["total_flops"])
+    parts: dict[str, float] = {}
+    for name, rec in flops["by_component"].items():
+        part = name.split(".", 1)[0]
+        parts[part] = parts.get(part, 0.0) + float(rec["flops"])
+    return {k: v / total for k, v in sorted(parts.items())} if total > 0 else {}
 
 
 def _write_extra_images(field, origins, dirs, settings, occupancy, chunk, H, W, render_dir: Path, name: str) -> None:

@@ -74,7 +74,8 @@ class TrainResult:
 
 def render_settings_for(field: Field, scene: Scene, step_ratio: float, skip_threshold: float) -> RenderSettings:
     step = step_from_voxels(field.aabb.cpu(), field.resolution()["voxel_grid"], step_ratio)
-    return RenderSettings(step, scene.near, scene.far, scene.background, skip_threshold)
+    # the field sees (and may adjust) what it will be rendered with: see Field.adopt_render_settings
+    return field.adopt_render_settings(RenderSettings(step, scene.near, scene.far, scene.background, skip_threshold))
 
 
 def training_rays(scene: Scene, aabb: torch.Tensor, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -349,7 +349,6 @@ def _experts(ctx: StageContext) -> tuple[list, list]:
 @register_stage("finetune")
 def finetune_stage(ctx: StageContext) -> dict[str, Any]:
     from moenerf.moe import MoEConfig, build_moe
-    from moenerf.train import render_settings_for
 
     _prepare(ctx)
     cfg = ctx.config
@@ -359,8 +358,6 @@ def finetune_stage(ctx: StageContext) -> dict[str, Any]:
         raise ValueError(f"expected {cfg['num_experts']} pretrained experts, got {len(experts)}")
     train_cfg = _train_config(cfg["train"], ctx)
     moe = build_moe(experts, MoEConfig.from_any(dict(cfg["moe"])), occupancies=occupancies)
-    # the density filter's alpha must be computed for the step the trainer renders with
-    moe.set_filter_step(render_settings_for(moe, scene, train_cfg.step_ratio, train_cfg.skip_threshold).step_size)
     return _train_and_save(ctx, moe, scene, train_cfg)
 
 
@@ -402,10 +399,6 @@ def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
     (model_dep,) = [d for d in ctx.spec.deps if ctx.inputs[d].get("kind") != "scene"]
     field, saved = load_checkpoint(ctx.file(model_dep, "checkpoint"))
     eval_cfg = EvalConfig(**cfg["eval"])
-    if hasattr(field, "set_filter_step"):
-        from moenerf.train import render_settings_for
-
-        field.set_filter_step(render_settings_for(field, scene, eval_cfg.step_ratio, eval_cfg.skip_threshold).step_size)
     training = ctx.inputs[model_dep].get("training")
     extra = {"model": cfg["model"], "budget": cfg["budget"], "training": training,
              "stage": {"name": ctx.spec.name, "key": ctx.spec.key, "model_stage": model_dep, "model_key": ctx.inputs[model_dep]["key"]}}
@@ -430,22 +423,10 @@ def summarize_results(results: dict[str, Any]) -> dict[str, Any]:
 
 
 def expert_shares(results: dict[str, Any]) -> dict[str, float]:
-    """Share of the points each expert evaluated on the test views, from the FLOP meter's point
-    counts (the mixture names its experts' cost components ``expert{i}``)."""
-    points = (results.get("cost") or {}).get("points_by_component_per_image") or {}
-    per_expert: dict[str, float] = {}
-    for comp, n in points.items():
-        head, _, tail = comp.partition(".")
-        if head.startswith("expert") and head[6:].isdigit() and tail in ("forward", ""):
-            per_expert[head] = per_expert.get(head, 0.0) + float(n)
-    total = sum(per_expert.values())
-    if not total:
-        return {}
-    # an expert that was never routed a point records nothing: it still has a share (zero)
-    count = int((results.get("budget") or {}).get("num_experts") or 0)
-    for i in range(count):
-        per_expert.setdefault(f"expert{i}", 0.0)
-    return {k: per_expert[k] / total for k in sorted(per_expert, key=lambda s: int(s[6:]))}
+    """Share of the points each sub-model evaluated on the test views, as the field reported it
+    (``metrics.point_shares``, from ``Field.extra_results``); empty for a single model."""
+    shares = (results.get("metrics") or {}).get("point_shares") or {}
+    return {str(k): float(v) for k, v in shares.items()}
 
 
 @register_stage("report")

@@ -25,7 +25,7 @@ def test_gates_give_probabilities(kind):
 
 
 def test_paper_gate_shape_and_flops():
-    gate = build_gate({"resolution": 8}, 5)
+    gate = build_gate({"resolution": 8, "layers": 2, "hidden": 64}, 5)
     assert gate.mlp.widths == [12, 64, 64, 5]  # 2 hidden layers of 64 (Sec. 4.1)
     assert gate.encoding.shape == (8, 8, 8) and gate.encoding.channels == 12
     hand = 2 * 8 * 12 + 2 * (12 * 64 + 64 * 64 + 64 * 5)
@@ -139,3 +139,36 @@ def test_dense_gate_grid_interpolates_as_a_dense_grid():
     assert torch.allclose(table.double()(x64), ref.double()(x64), atol=1e-12)
     (table.double()(x64) ** 2).sum().backward()
     assert table.table.grad is not None and torch.isfinite(table.table.grad).all()
+
+
+def test_default_gate_is_one_hidden_layer_position_only():
+    gate = build_gate({"resolution": 8}, 3)  # on its own, no mixture to size it: 64 wide
+    assert gate.mlp.widths == [12, 64, 3] and not gate.use_dirs
+
+
+@pytest.mark.parametrize("expert_flops,use_dirs,layers", [(13776.0, False, 1), (6768.0, False, 1), (13776.0, True, 1), (40000.0, False, 2)])
+def test_auto_width_keeps_the_gate_under_its_cost_ratio(expert_flops, use_dirs, layers):
+    from moenerf.moe.gate import auto_gate_hidden, gate_spec
+
+    spec = gate_spec({"resolution": 8, "use_dirs": use_dirs, "layers": layers})
+    hidden = auto_gate_hidden(spec, 5, expert_flops)
+    gate = build_gate({**spec, "hidden": hidden}, 5)
+    assert gate.flops_per_point() <= 0.15 * expert_flops
+    # and it is the widest such (multiples of 8, at most 64): one step wider would not fit
+    if hidden < 64:
+        wider = build_gate({**spec, "hidden": hidden + 8}, 5)
+        assert wider.flops_per_point() > 0.15 * expert_flops
+
+
+def test_a_mixture_sizes_its_gate_from_its_cheapest_expert():
+    from moenerf.fields.dense_grid import DenseGridField
+    from moenerf.moe import build_moe
+
+    box = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
+    experts = [DenseGridField(box, num_voxels=n, mlp_hidden=h, upsample_steps=[]) for n, h in [(512, 32), (1000, 64)]]
+    moe = build_moe(experts, {"top_k": 1, "gate": {"resolution": 4}})
+    cheapest = experts[0].flops_per_point()["forward"]
+    assert moe.gate.flops_per_point() <= 0.15 * cheapest
+    assert moe.config.gate["hidden"] == moe.gate.mlp.widths[1]  # the checkpoint records the chosen width
+    paper = build_moe(experts, {"top_k": 1, "gate": {"resolution": 4, "layers": 2, "hidden": 64}})
+    assert paper.gate.mlp.widths == [12, 64, 64, 2]

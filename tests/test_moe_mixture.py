@@ -347,7 +347,8 @@ def test_null_options_keep_the_defaults_and_config_mappings_become_dicts():
     cfg = MoEConfig.from_any({"top_k": 1, "weights": None, "gate": {"resolution": [8, 8, 8], "hidden": None}})
     assert cfg.weights == "paper"
     full = cfg.validated(3)
-    assert full.gate["hidden"] == 64 and full.gate["resolution"] == [8, 8, 8]
+    # null: the default, which for the grid gate's width is "sized by the mixture" (still None here)
+    assert full.gate["hidden"] is None and full.gate["layers"] == 1 and full.gate["resolution"] == [8, 8, 8]
     omegaconf = pytest.importorskip("omegaconf")
     conf = omegaconf.OmegaConf.create({"top_k": 2, "gate": {"resolution": [8, 8, 8]}, "filter": {"threshold": None}})
     moe = build_moe(dense_experts(), conf)
@@ -392,3 +393,76 @@ def test_model_agnostic_other_families_with_a_gate_of_their_family(family, grid,
     x, dd = points(50)
     with torch.no_grad():
         assert torch.equal(moe(x, dd)[1], loaded(x, dd)[1])
+
+
+# ---- the Field hooks: the mixture needs no special case above the Field contract ----------------
+class _Scene:
+    near, far, background = 0.1, 6.0, (1.0, 1.0, 1.0)
+
+
+def test_adopted_render_settings_make_the_renderers_skip_the_filter_run_once():
+    from moenerf.train import render_settings_for
+
+    o, d = rays(64)
+    direct = make_moe(k=2).eval()
+    st = render_settings_for(direct, _Scene(), 0.5, 1e-4)  # the trainer's and evaluator's way
+    adopted = copy.deepcopy(direct)
+    adopted.adopt_render_settings(st)
+    # before the hook, forward filters again what the renderer's skip already filtered
+    direct._renderer_filters = False
+    with cost.FlopMeter() as twice, torch.no_grad():
+        a = render_rays(direct, o, d, st)
+    with cost.FlopMeter() as once, torch.no_grad():
+        b = render_rays(adopted, o, d, st)
+    samples = len(b.samples)
+    assert samples > 0 and once.points["filter"] < twice.points["filter"]
+    # once: V_D runs on the samples the skip sees and on nothing else
+    assert twice.points["filter"] == once.points["filter"] + len(a.samples)
+    # and nothing else changed: the same points reach the same experts, the same pixels come out
+    assert {k: v for k, v in once.points.items() if k != "filter"} == {k: v for k, v in twice.points.items() if k != "filter"}
+    assert torch.equal(a.rgb, b.rgb) and torch.equal(a.opacity, b.opacity)
+    stats = adopted.routing_stats()
+    assert stats["points"] == once.points["filter"] and 0 < stats["points_kept"] <= stats["points"]
+
+
+def test_a_learned_filter_stays_in_forward():
+    moe = make_moe(k=1, filter={"learned": True}).train()
+    moe.adopt_render_settings(settings(0.05))
+    assert moe._renderer_filters is False
+
+
+@pytest.mark.parametrize("choice,expert", [("finest", 2), ("lowest", 0), ("source", 0), (1, 1)])
+def test_the_sampling_step_is_counted_in_the_chosen_experts_voxels(choice, expert):
+    from moenerf.render import step_from_voxels
+    from moenerf.train import render_settings_for
+
+    moe = make_moe(k=1, filter={"step": choice})
+    st = render_settings_for(moe, _Scene(), 0.5, 1e-4)
+    want = step_from_voxels(moe.aabb, moe.experts[expert].resolution()["voxel_grid"], 0.5)
+    assert st.step_size == pytest.approx(want, rel=1e-6) and moe.filter_step == st.step_size
+    assert st.skip_threshold == moe.density_filter.threshold
+
+
+def test_bad_step_choice_is_named():
+    with pytest.raises(ValueError, match="density-filter step"):
+        make_moe(filter={"step": "middle"})
+    with pytest.raises(ValueError, match="out of range"):
+        make_moe(filter={"step": 7}).step_expert()
+
+
+def test_extra_results_carry_routing_pruning_and_a_share_for_every_expert():
+    from moenerf.train import render_settings_for
+
+    moe = make_moe(k=1).eval()
+    force_gate(moe, [0.0, 9.0, 0.0])  # every point to expert1
+    st = render_settings_for(moe, _Scene(), 0.5, 1e-4)
+    moe.begin_evaluation()
+    o, d = rays(32)
+    with torch.no_grad():
+        render_rays(moe, o, d, st)
+    extra = moe.extra_results((o, d), st, None, 4096)
+    assert extra["metrics"]["point_shares"] == {"expert0": 0.0, "expert1": 1.0, "expert2": 0.0}
+    assert extra["metrics"]["nonzero_parameters_reachable"] == extra["moe"]["pruning"]["nonzero_after"]
+    assert extra["moe"]["routing"]["evaluations_per_expert"][1] > 0
+    moe.begin_evaluation()
+    assert moe.routing_stats()["points"] == 0

@@ -92,6 +92,9 @@ class TableField(Field):
     def resolution(self):
         return {"voxel_grid": [4, 4, 4]}
 
+    def flops_per_point(self):  # the mixture sizes its gate from its experts' cost
+        return {"forward": 100.0, "density": 10.0}
+
 
 def test_unknown_encodings_are_left_whole_and_reported():
     moe = build_moe([TableField(), TableField()], MoEConfig(top_k=1, gate={"resolution": 4}, filter={"init": "none"}))

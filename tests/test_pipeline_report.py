@@ -109,13 +109,14 @@ def test_the_best_single_expert_is_stated_too():
     assert best_expert_sentence([m for m in MODELS if m["role"] in ("expert", "baseline")]) is None
 
 
-def test_an_expert_that_got_no_points_has_a_zero_share():
+def test_shares_are_what_the_field_reported_and_a_single_model_has_none():
     from pipelines.stages import expert_shares
 
-    results = {"budget": {"num_experts": 3}, "cost": {"points_by_component_per_image": {
-        "expert2.forward": 30.0, "gate": 30.0, "filter": 60.0}}}
+    # the mixture reports every expert, a zero share included (tests/test_moe_mixture.py)
+    results = {"metrics": {"point_shares": {"expert0": 0.0, "expert1": 0.0, "expert2": 1.0}},
+               "cost": {"points_by_component_per_image": {"expert2.forward": 30.0, "gate": 30.0}}}
     assert expert_shares(results) == {"expert0": 0.0, "expert1": 0.0, "expert2": 1.0}
-    single = {"cost": {"points_by_component_per_image": {"dense.forward": 10.0, "dense.density": 10.0}}}
+    single = {"metrics": {}, "cost": {"points_by_component_per_image": {"dense.forward": 10.0, "dense.density": 10.0}}}
     assert expert_shares(single) == {}
 
 

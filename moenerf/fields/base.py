@@ -14,10 +14,13 @@ knowing which field produced them.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from torch import Tensor, nn
+
+if TYPE_CHECKING:  # render.py imports no field code; the hint only
+    from moenerf.render import RenderSettings
 
 
 class Field(nn.Module):
@@ -81,6 +84,28 @@ class Field(nn.Module):
     def extra_images(self, render_view) -> dict[str, Tensor]:
         """Pictures beside the renders of a test view ([H, W, 3] in [0, 1], by name).
         ``render_view(field)`` renders the current view with any field; none by default."""
+        return {}
+
+    # ---- hooks for what only some fields have (all no-ops here) ---------------------------------
+    # A caller that knows nothing about a field's kind calls these at fixed points; a field with
+    # something to add (a mixture: its filter's step, its routing shares) overrides them.  No
+    # layer above the fields needs to name a kind of field.
+    def adopt_render_settings(self, settings: "RenderSettings") -> "RenderSettings":
+        """The settings every render of this field will use (called by ``render_settings_for``,
+        hence by the trainer and the evaluator).  A field may keep what it needs from them and
+        return adjusted ones (e.g. its own sampling step).  Default: unchanged."""
+        return settings
+
+    def begin_evaluation(self) -> None:
+        """Called before the evaluator renders the views it measures (reset per-evaluation counters)."""
+
+    def extra_results(self, rays: tuple[Tensor, Tensor], settings: "RenderSettings", occupancy: Any,
+                      chunk: int) -> dict[str, Any]:
+        """Sections for results.json after the evaluator rendered ``rays`` (origins, directions:
+        [R, 3] each) with ``settings`` and ``occupancy``.  Each key becomes a top-level section,
+        except ``metrics``, whose entries join the metrics.  A ``metrics["point_shares"]``
+        mapping (sub-model name -> share of the points it evaluated) is what the report plots.
+        None by default."""
         return {}
 
     # ---- checkpoints -----------------------------------------------------------------------------

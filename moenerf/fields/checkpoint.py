@@ -14,21 +14,28 @@ from moenerf.fields.base import Field
 FORMAT_VERSION = 1
 
 
-def field_record(field: Field) -> dict[str, Any]:
+def field_record(field: Field, with_state: bool = True) -> dict[str, Any]:
+    """Class, family, constructor arguments and (``with_state``) the state dict.  Without the
+    state it is the record a composite field (a mixture) keeps of a part whose state its own
+    state dict already holds."""
     cls = type(field)
-    return {
+    record: dict[str, Any] = {
         "class": f"{cls.__module__}.{cls.__qualname__}",
         "family": field.family,
         "kwargs": field.init_kwargs(),
-        "state_dict": {k: v.detach().cpu().clone() for k, v in field.state_dict().items()},
     }
+    if with_state:
+        record["state_dict"] = {k: v.detach().cpu().clone() for k, v in field.state_dict().items()}
+    return record
 
 
 def field_from_record(record: dict[str, Any], map_location: str | torch.device = "cpu") -> Field:
+    """The field a record describes; a record without ``state_dict`` gives a freshly built one."""
     module_name, _, cls_name = record["class"].rpartition(".")
     cls = getattr(importlib.import_module(module_name), cls_name)
     field = cls(**record["kwargs"])
-    field.load_state_dict(record["state_dict"])
+    if "state_dict" in record:
+        field.load_state_dict(record["state_dict"])
     return field.to(map_location)
 
 

@@ -23,7 +23,9 @@ enters no loss there.)
 Spec keys (``MoEConfig.filter``): ``init`` "lowest" | "highest" | "none" (no filter: every
 point goes to the gate), ``threshold`` (1e-4, on alpha), ``learned`` (False),
 ``resolution`` (None: the source expert's voxel grid; or an int / three ints), ``lr`` (0.1),
-``distill_weight`` (1.0).
+``distill_weight`` (1.0), ``step``: whose voxel the mixture's sampling step is counted in
+(Sec. 3.2 samples the ray before filtering it): "finest" (the authors' code, and what the
+single-expert baseline does), "lowest", "source" (V_D's expert) or an expert index.
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ FILTER_DEFAULTS: dict[str, Any] = {
     "resolution": None,
     "lr": 0.1,
     "distill_weight": 1.0,
+    "step": "finest",
 }
+STEP_CHOICES = ("finest", "lowest", "source")
 # Densities below this bake to the same raw value (softplus^-1(1e-30) ~ -69): empty.
 _MIN_BAKED_DENSITY = 1e-30
 
@@ -62,6 +66,10 @@ def filter_spec(spec: dict[str, Any] | None) -> dict[str, Any]:
     if not float(out["threshold"]) >= 0:
         raise ValueError(f"density-filter threshold must be >= 0, got {out['threshold']}")
     out["threshold"] = float(out["threshold"])
+    step = out["step"]
+    if isinstance(step, bool) or not (step in STEP_CHOICES or isinstance(step, int) or (isinstance(step, str) and step.isdigit())):
+        raise ValueError(f"density-filter step must be one of {', '.join(STEP_CHOICES)} or an expert index, got {step!r}")
+    out["step"] = step if step in STEP_CHOICES else int(step)
     out["learned"] = bool(out["learned"])
     res = out["resolution"]
     if res is not None:

@@ -19,8 +19,14 @@ Spec keys (``MoEConfig.gate``), all optional:
               than any expert at CPU scale (a fixed 128^3 gate would dwarf 48^3..76^3 experts).
               A gate built on its own defaults to 64 (dense) / 128 (factorized)
 ``channels``  C, features per point (12, as DVGO's feature grid)
-``hidden``, ``layers``  the MLP: ``layers`` hidden layers of width ``hidden`` (paper: 2 x 64;
-              the authors' code: 1 x 64); switch gate: width 256 (Switch-NeRF's code)
+``hidden``, ``layers``  the MLP: ``layers`` hidden layers of width ``hidden``.  Default: one
+              hidden layer (the authors' code; the paper says 2 x 64: ``layers=2 hidden=64``)
+              whose width a mixture chooses so that the gate costs at most ``max_cost_ratio``
+              of its cheapest expert per point (:func:`auto_gate_hidden`; a gate built on its
+              own: 64).  Switch gate: width 256 (Switch-NeRF's code)
+``max_cost_ratio`` 0.15: the gate's FLOPs per point over the cheapest expert's, for the automatic
+              width.  The authors' gate (39 -> 64 -> M in front of 128-wide DVGO decoders) is
+              about 0.13 of an expert; a 2 x 64 gate in front of our 64-wide decoders was 0.75
 ``use_dirs``  append the DVGO view encoding of d (27 dims) to the MLP input
 ``init``      "random": V_G ~ N(0, init_std), MLP biases 0 (see ``_zero_biases``) | "expert": the
               lowest expert's feature grid, resampled (authors; dense experts, matching channels)
@@ -51,8 +57,9 @@ GATE_DEFAULTS: dict[str, Any] = {
     "grid": "dense",
     "resolution": None,  # per grid kind, below
     "channels": 12,
-    "hidden": None,  # per gate kind
-    "layers": None,
+    "hidden": None,  # grid gate: sized by the mixture (auto_gate_hidden); switch: 256
+    "layers": None,  # grid gate: 1 (the authors'); the paper's is 2
+    "max_cost_ratio": 0.15,
     "use_dirs": False,
     "init": "random",
     "init_std": 0.1,
@@ -74,6 +81,26 @@ def auto_gate_resolution(lowest_voxel_grid: list[int]) -> list[int]:
     return [max(2, int(round(GATE_RESOLUTION_RATIO * int(n)))) for n in lowest_voxel_grid]
 
 
+STANDALONE_HIDDEN = 64  # a grid gate's width when no mixture sized it
+_WIDTH_QUANTUM = 8
+
+
+def auto_gate_hidden(spec: dict[str, Any], num_experts: int, cheapest_expert_flops: float) -> int:
+    """The widest hidden layer (a multiple of 8, between 8 and 64) for which a grid gate of this
+    spec costs at most ``spec["max_cost_ratio"]`` x ``cheapest_expert_flops`` per point; 8 when
+    even that does not fit (tiny experts)."""
+    full = gate_spec({**spec, "hidden": None})
+    _, channels, lookup = _build_grid_encoding({**full, "init_std": 0.0})  # a throwaway V_G: its exact cost
+    inputs = channels + (positional_encoding_dim(3, VIEW_FREQS) if full["use_dirs"] else 0)
+    budget = float(full["max_cost_ratio"]) * float(cheapest_expert_flops)
+    best = _WIDTH_QUANTUM
+    for width in range(_WIDTH_QUANTUM, STANDALONE_HIDDEN + 1, _WIDTH_QUANTUM):
+        widths = [inputs] + [width] * int(full["layers"]) + [int(num_experts)]
+        if lookup + cost.mlp_flops(widths) <= budget:
+            best = width
+    return best
+
+
 def gate_spec(spec: dict[str, Any] | None) -> dict[str, Any]:
     """The full gate spec: defaults filled in, unknown keys and bad values rejected."""
     spec = {k: v for k, v in dict(spec or {}).items() if v is not None}  # null: the default
@@ -89,14 +116,17 @@ def gate_spec(spec: dict[str, Any] | None) -> dict[str, Any]:
         raise ValueError(f"unknown gate init {out['init']!r}; expected 'random' or 'expert'")
     if out["resolution"] is None:
         out["resolution"] = _RESOLUTION_DEFAULTS[out["grid"]]
-    if out["hidden"] is None:
-        out["hidden"] = 256 if out["kind"] == "switch" else 64
+    if out["hidden"] is None and out["kind"] != "grid":
+        out["hidden"] = 256 if out["kind"] == "switch" else STANDALONE_HIDDEN
     if out["layers"] is None:
-        out["layers"] = 2
+        out["layers"] = 1
+    if not float(out["max_cost_ratio"]) > 0:
+        raise ValueError(f"gate max_cost_ratio must be > 0, got {out['max_cost_ratio']}")
+    out["max_cost_ratio"] = float(out["max_cost_ratio"])
     if out["pe_freqs"] is None:
         out["pe_freqs"] = 12 if out["kind"] == "switch" else 4
     for key in ("channels", "hidden", "layers"):
-        if int(out[key]) < 1:
+        if out[key] is not None and int(out[key]) < 1:
             raise ValueError(f"gate {key} must be >= 1, got {out[key]}")
     res = out["resolution"]
     res = [int(res)] * 3 if isinstance(res, (int, float)) else [int(r) for r in res]
@@ -171,7 +201,8 @@ class GridGate(Gate):
         self.grid_kind = spec["grid"]
         self.resolution_ = list(spec["resolution"])
         self.encoding, channels, self._grid_flops = _build_grid_encoding(spec)
-        widths = [channels + self._dir_dim()] + [int(spec["hidden"])] * int(spec["layers"]) + [self.num_experts]
+        hidden = int(spec["hidden"]) if spec["hidden"] is not None else STANDALONE_HIDDEN
+        widths = [channels + self._dir_dim()] + [hidden] * int(spec["layers"]) + [self.num_experts]
         self.mlp = MLP(widths)
         _zero_biases(self.mlp)
 

@@ -13,19 +13,27 @@ The ensemble (``MoEConfig(ensemble=True)``, the paper's "Ens") is the limit case
 G_i = 1/M: no gate, no gate FLOPs, no aux loss; all experts are finetuned jointly.
 
 The mixture needs a step to turn V_D's density into an alpha (forward receives points, not
-intervals): ``filter_step``, in world units.  Whoever builds the mixture should pass the
-render step (``build_moe(experts, cfg, filter_step=settings.step_size)``) or call
-:meth:`MoEField.set_filter_step`; by default it is half a voxel of the finest expert, which is
-what the trainer and evaluator use with their default ``step_ratio=0.5``.
+intervals): ``filter_step``, in world units.  :meth:`MoEField.adopt_render_settings` (the
+``Field`` hook every ``render_settings_for`` calls, so the trainer and the evaluator) sets it
+to the render step; before that it is half a voxel of the finest expert.
+
+Sampling and filtering once.  The hook also sets the render step itself: ``filter.step``
+names the expert whose voxel the step is counted in (``"finest"``, as the authors' code and
+the single-expert baseline; ``"lowest"``; ``"source"``, V_D's expert; or an index).  And it
+makes the renderer's empty-space skip *be* the filter: the renderer drops every sample whose
+alpha under :meth:`skip_density` (V_D) is at or below its threshold, which the hook raises to
+the filter's T at least, so a point that reaches :meth:`forward` from the renderer has
+already passed V_D and forward does not evaluate V_D a second time.  A learned V_D (it needs
+the gradient of its own alpha in forward) and direct calls before the hook keep the filter in
+forward.
 
 The mixture wraps the expert objects it is given (no copy): finetuning changes them.
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field as dc_field, fields
+from dataclasses import asdict, dataclass, field as dc_field, fields, replace
 from typing import Any
 
 import torch
@@ -33,13 +41,14 @@ from torch import Tensor, nn
 
 from moenerf import cost
 from moenerf.fields.base import Field
+from moenerf.fields.checkpoint import field_from_record, field_record
 from moenerf.fields.encoding import DenseGrid
 from moenerf.moe.density_filter import DensityFilter, filter_spec
-from moenerf.moe.gate import auto_gate_resolution, build_gate, gate_spec
+from moenerf.moe.gate import auto_gate_hidden, auto_gate_resolution, build_gate, gate_spec
 from moenerf.moe.losses import NORMALIZERS, WEIGHT_SCHEMES, load_balance_loss, resolution_weights
 from moenerf.moe.router import COMBINE_MODES, Combiner, dispatch, top_k
 from moenerf.occupancy import OccupancyGrid
-from moenerf.render import alpha_from_density, step_from_voxels
+from moenerf.render import RenderSettings, alpha_from_density, step_from_voxels
 
 
 @dataclass
@@ -117,25 +126,6 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _class_path(obj: Any) -> str:
-    cls = type(obj)
-    return f"{cls.__module__}.{cls.__qualname__}"
-
-
-def _expert_spec(expert: Field) -> dict[str, Any]:
-    """An expert's checkpoint record without its state (the mixture's state_dict holds that)."""
-    return {"class": _class_path(expert), "family": expert.family, "kwargs": expert.init_kwargs()}
-
-
-def _expert_from_spec(spec: dict[str, Any]) -> Field:
-    module_name, _, cls_name = spec["class"].rpartition(".")
-    cls = getattr(importlib.import_module(module_name), cls_name)
-    expert = cls(**spec["kwargs"])
-    if "state_dict" in spec:  # a full field_record
-        expert.load_state_dict(spec["state_dict"])
-    return expert
-
-
 def _voxel_count(field: Field) -> int:
     n = 1
     for s in field.resolution()["voxel_grid"]:
@@ -167,7 +157,7 @@ class MoEField(Field):
         restored: bool = False,
         occupancies: list | None = None,
     ) -> None:
-        experts = [e if isinstance(e, Field) else _expert_from_spec(e) for e in experts]
+        experts = [e if isinstance(e, Field) else field_from_record(e) for e in experts]
         if not experts:
             raise ValueError("a mixture needs at least one expert")
         boxes = torch.stack([e.aabb.detach().float().cpu() for e in experts])
@@ -187,6 +177,10 @@ class MoEField(Field):
         self.k = self.config.top_k
         self.register_buffer("aux_weights", resolution_weights(self.num_experts, self.config.weights).float(), persistent=False)
 
+        if not self.config.ensemble and self.config.gate["kind"] == "grid" and self.config.gate["hidden"] is None:
+            # the gate's width follows the experts' cost (gate.max_cost_ratio of the cheapest one)
+            cheapest = min(float(e.flops_per_point()["forward"]) for e in experts)
+            self.config.gate["hidden"] = auto_gate_hidden(self.config.gate, self.num_experts, cheapest)
         self.gate = None if self.config.ensemble else build_gate(self.config.gate, self.num_experts)
         fspec = self.config.filter
         self.density_filter: DensityFilter | None = None
@@ -205,6 +199,8 @@ class MoEField(Field):
         self.filter_step = float(filter_step) if filter_step is not None else default_step
         if not self.filter_step > 0:
             raise ValueError(f"filter_step must be positive, got {filter_step}")
+        # True once the renderer's skip applies V_D (adopt_render_settings): forward then trusts it
+        self._renderer_filters = False
         self.reset_routing_stats()
 
     @torch.no_grad()
@@ -236,24 +232,56 @@ class MoEField(Field):
 
     # ---- configuration -------------------------------------------------------------------------
     def set_filter_step(self, step: float) -> None:
-        """The world-unit step the filter's alpha is computed for (set it to the render step)."""
+        """The world-unit step the filter's alpha is computed for (the render step)."""
         if not float(step) > 0:
             raise ValueError(f"filter_step must be positive, got {step}")
         self.filter_step = float(step)
 
+    def step_expert(self) -> int:
+        """Index of the expert whose voxel the sampling step is counted in (``filter.step``)."""
+        choice = self.config.filter["step"]
+        if choice == "finest":
+            return max(range(self.num_experts), key=lambda i: _voxel_count(self.experts[i]))
+        if choice == "lowest":
+            return 0
+        if choice == "source":
+            return 0 if self.config.filter["init"] != "highest" else self.num_experts - 1
+        index = int(choice)
+        if not 0 <= index < self.num_experts:
+            raise ValueError(f"filter.step: expert index {index} out of range for {self.num_experts} experts")
+        return index
+
+    def adopt_render_settings(self, settings: RenderSettings) -> RenderSettings:
+        """The render step in voxels of :meth:`step_expert` (the ratio the caller chose, applied to
+        that expert's voxel instead of the finest one's), the filter's alpha for that step, and
+        the renderer's skip threshold raised to the filter's T, so that the skip is the filter
+        (module docstring: V_D runs once per sample)."""
+        finest = self.experts[max(range(self.num_experts), key=lambda i: _voxel_count(self.experts[i]))]
+        chosen = self.experts[self.step_expert()]
+        box = self.aabb.cpu()
+        scale = step_from_voxels(box, chosen.resolution()["voxel_grid"], 1.0) / step_from_voxels(box, finest.resolution()["voxel_grid"], 1.0)
+        out = replace(settings, step_size=settings.step_size * scale)
+        self.set_filter_step(out.step_size)
+        flt = self.density_filter
+        if flt is not None and not flt.learned:
+            out.skip_threshold = max(out.skip_threshold, flt.threshold)
+            self._renderer_filters = out.skip_threshold > 0
+        return out
+
     def init_kwargs(self) -> dict[str, Any]:
         return {
-            "experts": [_expert_spec(e) for e in self.experts],
+            "experts": [field_record(e, with_state=False) for e in self.experts],  # the state is the mixture's
             "config": asdict(self.config),
             "filter_step": self.filter_step,
             "restored": True,
         }
 
     # ---- the routed evaluation -------------------------------------------------------------------
-    def _route(self, x: Tensor, d: Tensor | None, with_rgb: bool, want_probs: bool = False):
+    def _route(self, x: Tensor, d: Tensor | None, with_rgb: bool, want_probs: bool = False, prefiltered: bool = False):
         """(rgb [N,3] or None, sigma [N], G(x) [N,M] or None, points per expert, points kept).
 
-        Filtered points get zeros everywhere; G(x) only with ``want_probs``."""
+        Filtered points get zeros everywhere; G(x) only with ``want_probs``.  ``prefiltered``:
+        the points have passed V_D already (the renderer's skip), so it is not evaluated again."""
         n, m, dtype = x.shape[0], self.num_experts, x.dtype
         xn = self.normalize(x)
         training = self.training and torch.is_grad_enabled()
@@ -261,7 +289,7 @@ class MoEField(Field):
         # Sec. 3.2: drop empty space before the gate.
         kept: Tensor | None = None  # None: every point survives (no index copies at all)
         alpha_d = None
-        if self.density_filter is not None:
+        if self.density_filter is not None and not prefiltered:
             learn = training and self.density_filter.learned
             with torch.set_grad_enabled(learn):
                 alpha_d = self.density_filter.alpha(xn, self.filter_step)
@@ -324,8 +352,12 @@ class MoEField(Field):
             self.report_loss("filter", w * torch.mean((a_d - a_mix.to(a_d.dtype)) ** 2))
 
     def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
-        rgb, sigma, _, counts, num_kept = self._route(x, d, with_rgb=True)
-        self._record_routing(x.shape[0], num_kept, counts)
+        prefiltered = self._renderer_filters
+        rgb, sigma, _, counts, num_kept = self._route(x, d, with_rgb=True, prefiltered=prefiltered)
+        if prefiltered:  # the filter's own counts were recorded when skip_density ran
+            self._record_routing(0, 0, counts)
+        else:
+            self._record_routing(x.shape[0], num_kept, counts)
         return rgb, sigma
 
     def gate_and_density(self, x: Tensor, d: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -342,7 +374,13 @@ class MoEField(Field):
         """V_D's density (what the renderer and occupancy grid skip empty space with)."""
         if self.density_filter is None:
             return self.density(x)
-        return self.density_filter.density(self.normalize(x))
+        sigma = self.density_filter.density(self.normalize(x))
+        if self._renderer_filters:  # this is the filter pass: count what it keeps
+            alpha = alpha_from_density(sigma, torch.full_like(sigma, self.filter_step))
+            kept = int((alpha > self.density_filter.threshold).sum())
+            self._routing["points"] += x.shape[0]
+            self._routing["kept"] += kept
+        return sigma
 
     # ---- routing statistics ----------------------------------------------------------------------
     def reset_routing_stats(self) -> None:
@@ -353,15 +391,17 @@ class MoEField(Field):
         r["points"] += n
         r["kept"] += num_kept
         r["counts"] = [a + b for a, b in zip(r["counts"], counts)]
-        self.report_stat("moe/filtered_fraction", 1.0 - num_kept / n if n else 0.0)
+        if n:
+            self.report_stat("moe/filtered_fraction", 1.0 - num_kept / n)
         total = sum(counts)
         for i, c in enumerate(counts):
             self.report_stat(f"moe/share_expert{i}", c / total if total else 0.0)
 
     def routing_stats(self) -> dict[str, Any]:
-        """Accumulated over every forward since the last :meth:`reset_routing_stats`:
-        points given, points past the filter, (point, expert) evaluations per expert and their
-        shares (shares sum to 1; with top-k each kept point counts k times)."""
+        """Accumulated since the last :meth:`reset_routing_stats`: points given to the filter,
+        points past it (counted where V_D ran: in forward, or in the renderer's skip once the
+        render settings are adopted), (point, expert) evaluations per expert and their shares
+        (shares sum to 1; with top-k each kept point counts k times)."""
         r = self._routing
         total = sum(r["counts"])
         return {
@@ -372,6 +412,23 @@ class MoEField(Field):
             "share_per_expert": [c / total if total else 0.0 for c in r["counts"]],
             "top_k": self.k,
         }
+
+    # ---- the evaluator's hooks -------------------------------------------------------------------
+    def begin_evaluation(self) -> None:
+        self.reset_routing_stats()
+
+    def extra_results(self, rays, settings, occupancy, chunk: int) -> dict[str, Any]:
+        """Routing over the evaluated views, and ||w||_0 after pruning the grid entries no routed
+        point of those rays reads (on a copy: pruning is in place)."""
+        import copy
+
+        from moenerf.moe.prune import prune_unread
+
+        routing = self.routing_stats()
+        pruned = prune_unread(copy.deepcopy(self), rays, settings, occupancy=occupancy, chunk=chunk)
+        shares = {f"expert{i}": s for i, s in enumerate(routing["share_per_expert"])}
+        return {"moe": {"routing": routing, "pruning": pruned},
+                "metrics": {"nonzero_parameters_reachable": pruned["nonzero_after"], "point_shares": shares}}
 
     # ---- accounting ------------------------------------------------------------------------------
     def resolution(self) -> dict[str, Any]:
