@@ -57,6 +57,10 @@ def model_record(label: str, role: str, results: dict[str, Any], train_seconds: 
         "train_seconds": train_seconds, "total_train_seconds": total_train_seconds,
         "render_seconds_per_image": (results.get("timings") or {}).get("render_seconds_per_image"),
         "expert_share": expert_shares(results),
+        # the FLOP split by part (results.json cost.flops_share_by_part): the gate's share, and
+        # the points per ray the field evaluated, say where a mixture's GFLOPs go
+        "gate_flops_share": ((results.get("cost") or {}).get("flops_share_by_part") or {}).get("gate"),
+        "samples_per_ray": m.get("samples_per_ray"),
         "budget": results.get("budget"), "run_id": run_id,
     }
 
@@ -152,6 +156,7 @@ TABLE_ROWS = [
     ("Render s/img", "render_seconds_per_image", ""),
     ("‖w‖₀ read by the test rays (pruned)", "nonzero_reachable", "params"),
     ("CPU s of the training stages", "total_cpu_seconds", "time"),
+    ("gate share of the GFLOPs", "gate_flops_share", ""), ("points per ray", "samples_per_ray", ""),
 ]
 
 

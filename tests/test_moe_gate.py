@@ -172,3 +172,25 @@ def test_a_mixture_sizes_its_gate_from_its_cheapest_expert():
     assert moe.config.gate["hidden"] == moe.gate.mlp.widths[1]  # the checkpoint records the chosen width
     paper = build_moe(experts, {"top_k": 1, "gate": {"resolution": 4, "layers": 2, "hidden": 64}})
     assert paper.gate.mlp.widths == [12, 64, 64, 2]
+
+
+def test_temperature_divides_the_logits_and_noise_only_acts_while_training():
+    torch.manual_seed(0)
+    plain = build_gate({"resolution": 8, "hidden": 16}, 3)
+    hot = build_gate({"resolution": 8, "hidden": 16, "temperature": 2.0, "noise": 0.5}, 3)
+    hot.load_state_dict(plain.state_dict())
+    x, _ = _xn(50)
+    with torch.no_grad():
+        logits = plain.logits(x)
+    hot.eval()
+    with torch.no_grad():
+        # the same computation as the gate's softmax of logits / 2 (float32 both ways)
+        torch.testing.assert_close(hot(x), torch.softmax(logits / 2.0, dim=-1))
+    hot.train()
+    noisy = hot(x)
+    assert not torch.allclose(noisy, torch.softmax(logits / 2.0, dim=-1))
+    assert torch.isfinite(noisy).all()
+    with pytest.raises(ValueError, match="temperature"):
+        gate_spec({"temperature": 0})
+    with pytest.raises(ValueError, match="noise"):
+        gate_spec({"noise": -1})

@@ -466,3 +466,24 @@ def test_extra_results_carry_routing_pruning_and_a_share_for_every_expert():
     assert extra["moe"]["routing"]["evaluations_per_expert"][1] > 0
     moe.begin_evaluation()
     assert moe.routing_stats()["points"] == 0
+
+
+def test_straight_through_top1_gives_the_expert_unscaled_and_still_trains_the_gate():
+    moe = make_moe(k=1, gate={"resolution": 8, "straight_through": True}).train()
+    force_gate(moe, [0.0, 1.0, 0.0])  # expert1 wins with p = e / (2 + e) ~ 0.58 < 1
+    with torch.no_grad():
+        last = moe.gate.mlp[-1]
+        last.weight.normal_(0.0, 1e-3)  # a gradient path from the features, still expert1 everywhere
+    x, d = points(300)
+    rgb, sigma = moe(x, d)
+    keep = sigma > 0
+    assert keep.any()
+    with torch.no_grad():
+        rgb1, sigma1 = moe.experts[1](x[keep], d[keep])
+    # weight 1 in the forward pass: the expert's own output, not p times it (tolerance: the
+    # weight is 1 + (p - p) in float32, exact to a few ulps)
+    torch.testing.assert_close(sigma[keep], sigma1, rtol=1e-6, atol=0)
+    torch.testing.assert_close(rgb[keep], rgb1, rtol=1e-6, atol=1e-7)
+    moe.collect_reports()
+    (rgb.sum() + sigma.sum()).backward()
+    assert moe.gate.mlp[-1].weight.grad.abs().sum() > 0  # the photometric path reaches the gate

@@ -33,6 +33,13 @@ Spec keys (``MoEConfig.gate``), all optional:
 ``init_std``  0.1
 ``pe_freqs``  positional-encoding frequencies of xyz for the linear (4) and switch (12) gates
 ``lr_grid``, ``lr_mlp``  0.1 and 1e-3 (authors' finetune)
+``temperature`` 1.0: the softmax is taken of logits / temperature (> 1 flattens the routing)
+``noise``     0.0: std of Gaussian noise added to the logits while training (noisy top-k gating,
+              Shazeer et al.); never at evaluation
+``straight_through`` False: the top-k weights the experts see are the renormalised ones (1 for
+              k = 1) in the forward pass, with the gradient of the raw probabilities (a
+              straight-through estimator), so a Top-1 expert's colour and density are not
+              scaled by p < 1 and the gate still learns from the photometric loss
 ``hash_levels`` (6, the paper's L), ``hash_log2_size`` (17), ``hash_features`` (2),
 ``hash_base_resolution`` (16), ``hash_max_resolution`` (None: the largest of ``resolution``)
 """
@@ -66,6 +73,9 @@ GATE_DEFAULTS: dict[str, Any] = {
     "pe_freqs": None,
     "lr_grid": 0.1,
     "lr_mlp": 1e-3,
+    "temperature": 1.0,
+    "noise": 0.0,
+    "straight_through": False,
     "hash_levels": 6,
     "hash_log2_size": 17,
     "hash_features": 2,
@@ -123,6 +133,12 @@ def gate_spec(spec: dict[str, Any] | None) -> dict[str, Any]:
     if not float(out["max_cost_ratio"]) > 0:
         raise ValueError(f"gate max_cost_ratio must be > 0, got {out['max_cost_ratio']}")
     out["max_cost_ratio"] = float(out["max_cost_ratio"])
+    if not float(out["temperature"]) > 0:
+        raise ValueError(f"gate temperature must be > 0, got {out['temperature']}")
+    if not float(out["noise"]) >= 0:
+        raise ValueError(f"gate noise must be >= 0, got {out['noise']}")
+    out["temperature"], out["noise"] = float(out["temperature"]), float(out["noise"])
+    out["straight_through"] = bool(out["straight_through"])
     if out["pe_freqs"] is None:
         out["pe_freqs"] = 12 if out["kind"] == "switch" else 4
     for key in ("channels", "hidden", "layers"):
@@ -145,12 +161,13 @@ class Gate(nn.Module):
 
     cost_name = "gate"
 
-    def __init__(self, num_experts: int, use_dirs: bool) -> None:
+    def __init__(self, num_experts: int, use_dirs: bool, temperature: float = 1.0, noise: float = 0.0) -> None:
         super().__init__()
         if num_experts < 1:
             raise ValueError(f"a gate needs at least one expert, got {num_experts}")
         self.num_experts = int(num_experts)
         self.use_dirs = bool(use_dirs)
+        self.temperature, self.noise = float(temperature), float(noise)
 
     def _dir_features(self, d: Tensor | None, like: Tensor) -> list[Tensor]:
         if not self.use_dirs:
@@ -170,7 +187,12 @@ class Gate(nn.Module):
         cost.record(self.cost_name, xn.shape[0], self.flops_per_point())
         if xn.shape[0] == 0:
             return xn.new_zeros(0, self.num_experts, dtype=torch.promote_types(xn.dtype, torch.float32))
-        return _probabilities(self.logits(xn, d))
+        logits = self.logits(xn, d)
+        if self.temperature != 1.0:
+            logits = logits / self.temperature
+        if self.noise > 0 and self.training and torch.is_grad_enabled():
+            logits = logits + self.noise * torch.randn_like(logits)
+        return _probabilities(logits)
 
     def flops_per_point(self) -> float:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -197,7 +219,7 @@ class GridGate(Gate):
     """V_G (dense, factorized or hash, the experts' family) + a shallow ReLU MLP (the paper's gate)."""
 
     def __init__(self, num_experts: int, spec: dict[str, Any]) -> None:
-        super().__init__(num_experts, spec["use_dirs"])
+        super().__init__(num_experts, spec["use_dirs"], spec["temperature"], spec["noise"])
         self.grid_kind = spec["grid"]
         self.resolution_ = list(spec["resolution"])
         self.encoding, channels, self._grid_flops = _build_grid_encoding(spec)
@@ -345,7 +367,7 @@ class LinearGate(Gate):
     """logits = W [gamma(xn) (, gamma(d))] + b: the "linear gating" of Table 2."""
 
     def __init__(self, num_experts: int, spec: dict[str, Any]) -> None:
-        super().__init__(num_experts, spec["use_dirs"])
+        super().__init__(num_experts, spec["use_dirs"], spec["temperature"], spec["noise"])
         self.pe_freqs = int(spec["pe_freqs"])
         self.linear = nn.Linear(positional_encoding_dim(3, self.pe_freqs) + self._dir_dim(), self.num_experts)
         with torch.no_grad():
@@ -367,7 +389,7 @@ class SwitchGate(Gate):
     Linear(W)] -> LayerNorm -> Linear(M, no bias).  Width ``hidden`` (256 by default)."""
 
     def __init__(self, num_experts: int, spec: dict[str, Any]) -> None:
-        super().__init__(num_experts, spec["use_dirs"])
+        super().__init__(num_experts, spec["use_dirs"], spec["temperature"], spec["noise"])
         self.pe_freqs, width = int(spec["pe_freqs"]), int(spec["hidden"])
         in_dim = positional_encoding_dim(3, self.pe_freqs) + self._dir_dim()
         self.net = nn.Sequential(

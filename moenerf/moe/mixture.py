@@ -313,6 +313,10 @@ class MoEField(Field):
             # renormalised only for k > 1, as the authors do: a k = 1 weight of 1 would cut the gate
             # off from the photometric loss
             values, indices = top_k(probs, self.k, self.config.renormalize and self.k > 1)
+            if self.config.gate["straight_through"]:
+                # forward: the renormalised weights (1 for k = 1); backward: the raw probabilities'
+                value = values / values.sum(dim=-1, keepdim=True).clamp(min=torch.finfo(values.dtype).tiny)
+                values = value.detach() + (values - values.detach())
         routed = dispatch(values, indices, m)
 
         combiner = Combiner(n, self.config.combine, self.filter_step, dtype, x.device, with_rgb)
