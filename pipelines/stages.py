@@ -331,8 +331,9 @@ def pretrain_stage(ctx: StageContext) -> dict[str, Any]:
     known = families()
     if cfg["family"] not in known:
         raise ValueError(f"unknown expert family {cfg['family']!r}; known: {', '.join(sorted(known))}")
-    kwargs = known[cfg["family"]].scale_capacity(dict(cfg["kwargs"]), float(cfg["capacity_factor"]))
-    field = build_field(cfg["family"], aabb=scene.aabb.tolist(), **kwargs)
+    # the box goes in before scaling: a family may size itself from it (TensoRF's parameter count)
+    kwargs = known[cfg["family"]].scale_capacity({**cfg["kwargs"], "aabb": scene.aabb.tolist()}, float(cfg["capacity_factor"]))
+    field = build_field(cfg["family"], **kwargs)
     out = _train_and_save(ctx, field, scene, _train_config(cfg["train"], ctx))
     out["kwargs"] = {k: v for k, v in kwargs.items() if k != "aabb"}
     return out

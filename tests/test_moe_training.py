@@ -40,3 +40,19 @@ def test_evaluation_writes_gate_pictures_next_to_the_renders(tmp_path):
     assert results["field"]["family"] == "moe"
     assert json.loads((tmp_path / "results.json").read_text())["metrics"]["gflops_per_image"] > 0
     assert moe.routing_stats()["points"] > 0
+
+
+@pytest.mark.slow  # three tiny pipelines, ~30 s each on the shared CPU
+@pytest.mark.parametrize("preset", ["tiny", "tiny_tensorf", "tiny_hash"])
+def test_the_pipeline_boosts_every_family_end_to_end(preset, tmp_path):
+    from pipelines.config import compose_config
+    from pipelines.run import run_pipeline
+
+    cfg = compose_config([f"experiment={preset}", f"workdir={tmp_path}", "tracking=off"])
+    out = run_pipeline(cfg)
+    models = {m["label"]: m for m in out["models"]}
+    assert {"baseline", "top1", "ensemble"} <= set(models)
+    top1 = models["top1"]
+    assert top1["psnr"] is not None and top1["gflops_per_image"] > 0
+    assert sum(top1["expert_share"].values()) == pytest.approx(1.0)
+    assert 0 < top1["gate_flops_share"] < 1 and models["ensemble"]["gate_flops_share"] is None

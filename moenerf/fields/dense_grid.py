@@ -43,6 +43,9 @@ from moenerf.fields.base import Field
 from moenerf.fields.encoding import MLP, DenseGrid, positional_encoding, positional_encoding_dim
 
 
+DECODER_SCALINGS = ("fixed", "resolution")
+
+
 def grid_shape_for_budget(aabb: Tensor, num_voxels: int) -> list[int]:
     """Voxels per axis with a product of about ``num_voxels``, cubic voxels over the box."""
     extent = (aabb[1] - aabb[0]).double()
@@ -66,8 +69,11 @@ class DenseGridField(Field):
         lr_grid: float = 0.1,
         lr_mlp: float = 1e-3,
         tv_weight: float = 0.0,
+        decoder_scaling: str = "fixed",
     ) -> None:
         super().__init__(aabb)
+        if decoder_scaling not in DECODER_SCALINGS:
+            raise ValueError(f"decoder_scaling must be one of {', '.join(DECODER_SCALINGS)}, got {decoder_scaling!r}")
         upsample_steps = [int(s) for s in upsample_steps]
         if current_num_voxels is None:
             current_num_voxels = int(num_voxels / 2 ** len(upsample_steps))
@@ -84,6 +90,7 @@ class DenseGridField(Field):
             lr_grid=float(lr_grid),
             lr_mlp=float(lr_mlp),
             tv_weight=float(tv_weight),
+            decoder_scaling=str(decoder_scaling),
         )
         self.num_voxels = int(num_voxels)
         self.upsample_steps = upsample_steps
@@ -160,8 +167,13 @@ class DenseGridField(Field):
 
     @classmethod
     def scale_capacity(cls, kwargs: dict[str, Any], factor: float) -> dict[str, Any]:
-        """The voxel budget (hence the grid parameters, which dominate) scales by ``factor``."""
+        """The voxel budget (hence the grid parameters, which dominate) scales by ``factor``; with
+        ``decoder_scaling="resolution"`` the colour MLP's width scales with the voxels per axis
+        (factor^(1/3)), so an expert's cost per point falls with its resolution (the mixture's
+        cheap low-resolution experts, docs/moe.md).  ``"fixed"``: every expert the same MLP."""
         out = dict(kwargs)
         out["num_voxels"] = int(round(kwargs.get("num_voxels", 80**3) * factor))
+        if kwargs.get("decoder_scaling", "fixed") == "resolution":
+            out["mlp_hidden"] = max(1, int(round(kwargs.get("mlp_hidden", 64) * float(factor) ** (1.0 / 3.0))))
         out.pop("current_num_voxels", None)
         return out

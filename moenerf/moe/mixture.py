@@ -384,6 +384,8 @@ class MoEField(Field):
             kept = int((alpha > self.density_filter.threshold).sum())
             self._routing["points"] += x.shape[0]
             self._routing["kept"] += kept
+            if x.shape[0]:
+                self.report_stat("moe/filtered_fraction", 1.0 - kept / x.shape[0])
         return sigma
 
     # ---- routing statistics ----------------------------------------------------------------------
