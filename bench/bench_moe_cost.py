@@ -131,6 +131,8 @@ def measure(m: int, args) -> list[dict]:
         r["x highest"] = r["GFLOPs/img"] / base_flops if base_flops else float("nan")
     rows["Top-2"]["x Ens"] = rows["Top-2"]["GFLOPs/img"] / rows["Ens"]["GFLOPs/img"]
 
+    if args.steps <= 0:  # FLOPs and points only (deterministic: no need for an idle machine)
+        return list(rows.values())
     optimizers = {k: build_optimizer(f) for k, f in configs.items()}
     for f in configs.values():
         f.train()
@@ -160,7 +162,7 @@ def main() -> None:
     ap.add_argument("--gate-res", type=int, default=0, help="V_G voxels per axis (0: the mixture's default)")
     ap.add_argument("--image", type=int, default=100, help="an image is image x image rays")
     ap.add_argument("--batch", type=int, default=1024, help="rays per training step (the pipelines' 1024)")
-    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=8, help="timed training steps (0: FLOPs and points only)")
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)

@@ -115,7 +115,7 @@ def main() -> None:
     ap.add_argument("--base", type=int, default=48, help="voxels per axis of the lowest expert")
     ap.add_argument("--hidden", type=int, default=128, help="experts' colour-MLP width (DVGO: 128)")
     ap.add_argument("--gate-res", type=int, default=0, help="voxels per axis of V_G (0: the mixture's default, 0.8 x the lowest expert)")
-    ap.add_argument("--gate-layers", type=int, default=2, help="hidden layers of the gate MLP (paper 2, authors 1)")
+    ap.add_argument("--gate-layers", type=int, default=0, help="hidden layers of the gate MLP (0: the default, 1 as the authors'; the paper's 2)")
     ap.add_argument("--filter", default="lowest", choices=["lowest", "highest"], help="which expert V_D is baked from")
     ap.add_argument("--batch", type=int, default=4096)
     ap.add_argument("--steps", type=int, default=12)
@@ -131,7 +131,7 @@ def main() -> None:
     single = copy.deepcopy(experts[-1])
     step_size = step_from_voxels(torch.tensor(AABB), single.resolution()["voxel_grid"], 0.5)
     settings = RenderSettings(step_size, 0.1, 6.0, (1.0, 1.0, 1.0), 1e-4)
-    gate = {"resolution": args.gate_res or None, "layers": args.gate_layers}
+    gate = {"resolution": args.gate_res or None, "layers": args.gate_layers or None}
     filt = {"init": args.filter}
     configs = {
         "single (highest)": single,

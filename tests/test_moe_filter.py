@@ -73,3 +73,33 @@ def test_v_d_is_zero_where_the_source_experts_occupancy_grid_is_empty():
     assert fog.skip_density(left).item() > 0.01  # softplus(shift) / voxel: alpha_init per voxel
     with pytest.raises(ValueError, match="one entry per expert"):
         build_moe(experts, MoEConfig(gate={"resolution": 4}), occupancies=[occ])
+
+
+def test_baked_from_a_dense_expert_of_its_shape_it_interpolates_as_the_expert_does():
+    from moenerf.render import step_from_voxels
+
+    expert = dense_experts(sizes=(6,))[0]
+    shape = expert.density_grid.shape
+    filt = DensityFilter(shape, voxel_size=step_from_voxels(torch.tensor(AABB), shape, 1.0))
+    filt.bake(expert.density, torch.tensor(AABB))
+    gen = torch.Generator().manual_seed(3)
+    x = torch.rand(4000, 3, generator=gen) * 1.8 - 0.9  # between vertices too, across the ball's edge
+    with torch.no_grad():
+        ref, got = expert.density(x), filt.density(x)
+    # V_D holds the expert's raw grid + shift (a float64 round trip through softplus, stored in
+    # float32): the same interpolation, to float32 rounding of raw values of size ~30
+    mask = ref > 1e-6
+    torch.testing.assert_close(got[mask], ref[mask], rtol=1e-4, atol=0)
+    # so it keeps the same points at the render threshold (not ~10% more, as in units of 1)
+    step = 0.05
+    keep_expert = -torch.expm1(-ref * step) > 1e-4
+    keep_filter = -torch.expm1(-got * step) > 1e-4
+    assert (keep_expert != keep_filter).sum() <= 2  # ties at the threshold only
+
+
+def test_checkpoints_from_before_the_scale_load_with_units_of_one():
+    filt = DensityFilter((3, 3, 3), voxel_size=0.5)
+    state = {k: v for k, v in filt.state_dict().items() if k != "scale"}
+    old = DensityFilter((3, 3, 3), voxel_size=0.5)
+    old.load_state_dict(state)
+    assert float(old.scale) == 1.0

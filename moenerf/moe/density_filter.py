@@ -1,13 +1,17 @@
 """Sec. 3.2: the density volume V_D that drops points in empty space before the gate.
 
-    sigma_D(x) = softplus(interpolate(x, V_D))            (Eq. 4)
+    sigma_D(x) = softplus(interpolate(x, V_D)) / s        (Eq. 4)
     keep x  <=>  alpha_D(x) = 1 - exp(-sigma_D(x) * step) > T    (T = 1e-4 by default)
 
 V_D is a one-channel dense grid of raw densities on vertices over the mixture's
 box.  It is *baked* from one expert, whatever its family: the expert's density is
 evaluated at V_D's vertices and stored through the inverse softplus, so
-sigma_D equals the expert's density at every vertex (for a dense expert of the
-same shape, everywhere up to the interpolation space).  The paper initialises V_D
+sigma_D equals the expert's density at every vertex.  ``s`` is V_D's voxel size in world
+units, the unit a dense expert's raw density is in (DVGO's softplus(raw + shift) / voxel):
+V_D baked from a dense expert of its own shape then holds that expert's raw grid plus its
+shift and interpolates exactly as the expert does, so it keeps the same points.  (With s = 1
+the interpolation ran in a different space, and V_D from the highest expert kept about 10%
+more points per ray than that expert's own skip: docs/moe.md.)  The paper initialises V_D
 from the lowest-resolution expert (``init="lowest"``, our default); the authors'
 code uses the highest one (``init="highest"``).
 
@@ -91,12 +95,21 @@ class DensityFilter(nn.Module):
 
     cost_name = "filter"
 
-    def __init__(self, shape: list[int] | tuple[int, int, int], threshold: float = 1e-4, learned: bool = False) -> None:
+    def __init__(self, shape: list[int] | tuple[int, int, int], threshold: float = 1e-4, learned: bool = False,
+                 voxel_size: float = 1.0) -> None:
         super().__init__()
         self.grid = DenseGrid(1, shape)
         self.threshold = float(threshold)
         self.learned = bool(learned)
         self.grid.grid.requires_grad_(self.learned)
+        if not float(voxel_size) > 0:
+            raise ValueError(f"density-filter voxel_size must be positive, got {voxel_size}")
+        self.register_buffer("scale", torch.tensor(float(voxel_size), dtype=torch.float64))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints from before ``scale`` baked V_D in units of 1
+        state_dict.setdefault(prefix + "scale", torch.tensor(1.0, dtype=torch.float64))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -107,7 +120,8 @@ class DensityFilter(nn.Module):
         cost.record(self.cost_name, xn.shape[0], cost.trilinear_flops(1))
         raw = self.grid(xn)[:, 0]
         inside = (xn.abs() <= 1).all(dim=-1)
-        return torch.where(inside, F.softplus(raw), torch.zeros_like(raw))
+        sigma = F.softplus(raw) / self.scale.to(raw.dtype)
+        return torch.where(inside, sigma, torch.zeros_like(raw))
 
     def alpha(self, xn: Tensor, step: float) -> Tensor:
         sigma = self.density(xn)
@@ -124,7 +138,7 @@ class DensityFilter(nn.Module):
         for s in range(0, u.shape[0], chunk):
             pts = (lo + u[s : s + chunk] * (hi - lo)).to(device=target.device, dtype=target.dtype)
             out[s : s + chunk] = density_fn(pts).reshape(-1).double().cpu()
-        raw = inverse_softplus(out).reshape(1, 1, *self.shape)
+        raw = inverse_softplus(out * self.scale.double().cpu()).reshape(1, 1, *self.shape)
         target.copy_(raw.to(dtype=target.dtype, device=target.device))
 
     def param_groups(self, lr: float) -> list[dict[str, Any]]:

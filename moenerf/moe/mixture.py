@@ -187,7 +187,8 @@ class MoEField(Field):
         if fspec["init"] != "none":
             source = self.experts[0] if fspec["init"] == "lowest" else self.experts[-1]
             shape = fspec["resolution"] or list(source.resolution()["voxel_grid"])
-            self.density_filter = DensityFilter(shape, fspec["threshold"], fspec["learned"])
+            voxel = step_from_voxels(self.aabb.cpu(), shape, 1.0)  # V_D's voxel, world units
+            self.density_filter = DensityFilter(shape, fspec["threshold"], fspec["learned"], voxel_size=voxel)
         self.to(self.aabb.device)
         if occupancies is not None and len(occupancies) != len(experts):
             raise ValueError(f"occupancies: one entry per expert ({len(experts)}), got {len(occupancies)}")
