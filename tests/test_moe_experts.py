@@ -25,3 +25,17 @@ def test_fixed_decoders_are_the_default_and_bad_scalings_are_named():
     assert fixed["mlp_hidden"] == 64 and fixed["num_voxels"] == 4000
     with pytest.raises(ValueError, match="decoder_scaling"):
         DenseGridField(AABB, num_voxels=512, decoder_scaling="width")
+
+
+def test_every_gate_and_filter_option_is_settable_from_the_pipeline_config():
+    from pathlib import Path
+
+    import yaml
+
+    from moenerf.moe.density_filter import FILTER_DEFAULTS
+    from moenerf.moe.gate import GATE_DEFAULTS
+
+    conf = yaml.safe_load((Path(__file__).resolve().parents[1] / "conf" / "moe" / "default.yaml").read_text())
+    # listed (as null: the core's default), so `moe.gate.<key>=...` works without a '+'
+    assert set(conf["gate"]) == set(GATE_DEFAULTS) and all(v is None for v in conf["gate"].values())
+    assert set(conf["filter"]) == set(FILTER_DEFAULTS) and all(v is None for v in conf["filter"].values())
