@@ -11,7 +11,7 @@ data:
 expert:
   kwargs:
     num_voxels: 110592        # 48^3 -> 61^3 -> 76^3 for M=3 (factors 1, 2, 4)
-    mlp_hidden: 64
+    mlp_hidden: 40            # decoders 40 -> 50 -> 63 wide (conf/expert/dense.yaml: decoder_scaling)
     upsample_steps: []
 moe:
   num_experts: 3
