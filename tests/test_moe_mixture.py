@@ -468,8 +468,9 @@ def test_extra_results_carry_routing_pruning_and_a_share_for_every_expert():
     assert moe.routing_stats()["points"] == 0
 
 
-def test_straight_through_top1_gives_the_expert_unscaled_and_still_trains_the_gate():
-    moe = make_moe(k=1, gate={"resolution": 8, "straight_through": True}).train()
+@pytest.mark.parametrize("st", [True, "top1"])
+def test_straight_through_top1_gives_the_expert_unscaled_and_still_trains_the_gate(st):
+    moe = make_moe(k=1, gate={"resolution": 8, "straight_through": st}).train()
     force_gate(moe, [0.0, 1.0, 0.0])  # expert1 wins with p = e / (2 + e) ~ 0.58 < 1
     with torch.no_grad():
         last = moe.gate.mlp[-1]
@@ -487,3 +488,22 @@ def test_straight_through_top1_gives_the_expert_unscaled_and_still_trains_the_ga
     moe.collect_reports()
     (rgb.sum() + sigma.sum()).backward()
     assert moe.gate.mlp[-1].weight.grad.abs().sum() > 0  # the photometric path reaches the gate
+
+
+def test_by_default_only_top1_is_straight_through_and_false_keeps_the_raw_probability():
+    x, d = points(200)
+    for k, gate, st in [(2, {}, False), (2, {"straight_through": True}, True), (1, {"straight_through": False}, False),
+                        (1, {}, True)]:
+        moe = make_moe(k=k, gate={"resolution": 8, **gate}).eval()
+        force_gate(moe, [0.0, 1.0, 0.5])  # expert1 first, expert2 second, everywhere
+        p = torch.softmax(torch.tensor([0.0, 1.0, 0.5]), dim=0)
+        with torch.no_grad():
+            _, sigma = moe(x, d)
+            keep = sigma > 0
+            own = [moe.experts[i].density(x[keep]) for i in (1, 2)]
+        w = p[1:3] if k == 2 else p[1:2]
+        if st:
+            w = w / w.sum()  # forward weights renormalised (1 for k = 1)
+        want = sum(wi * o for wi, o in zip(w, own))
+        # the same weighted sum computed two ways (float32): a few ulps apart
+        torch.testing.assert_close(sigma[keep], want, rtol=1e-5, atol=1e-6, msg=f"k={k} {gate}")

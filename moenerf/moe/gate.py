@@ -36,10 +36,12 @@ Spec keys (``MoEConfig.gate``), all optional:
 ``temperature`` 1.0: the softmax is taken of logits / temperature (> 1 flattens the routing)
 ``noise``     0.0: std of Gaussian noise added to the logits while training (noisy top-k gating,
               Shazeer et al.); never at evaluation
-``straight_through`` False: the top-k weights the experts see are the renormalised ones (1 for
-              k = 1) in the forward pass, with the gradient of the raw probabilities (a
-              straight-through estimator), so a Top-1 expert's colour and density are not
-              scaled by p < 1 and the gate still learns from the photometric loss
+``straight_through`` "top1" (default) | True | False: the top-k weights the experts see are the
+              renormalised ones (1 for k = 1) in the forward pass, with the gradient of the raw
+              probabilities (a straight-through estimator), so a Top-1 expert's colour and
+              density are not scaled by p < 1 and the gate still learns from the photometric
+              loss.  "top1": for k = 1 only (measured: +1.07 dB for Top-1 over the raw p of
+              Eq. 9, docs/moe.md); False: the paper's raw probabilities for every k
 ``hash_levels`` (6, the paper's L), ``hash_log2_size`` (17), ``hash_features`` (2),
 ``hash_base_resolution`` (16), ``hash_max_resolution`` (None: the largest of ``resolution``)
 """
@@ -75,7 +77,7 @@ GATE_DEFAULTS: dict[str, Any] = {
     "lr_mlp": 1e-3,
     "temperature": 1.0,
     "noise": 0.0,
-    "straight_through": False,
+    "straight_through": "top1",
     "hash_levels": 6,
     "hash_log2_size": 17,
     "hash_features": 2,
@@ -138,7 +140,8 @@ def gate_spec(spec: dict[str, Any] | None) -> dict[str, Any]:
     if not float(out["noise"]) >= 0:
         raise ValueError(f"gate noise must be >= 0, got {out['noise']}")
     out["temperature"], out["noise"] = float(out["temperature"]), float(out["noise"])
-    out["straight_through"] = bool(out["straight_through"])
+    if out["straight_through"] not in (True, False, "top1"):
+        raise ValueError(f"gate straight_through must be true, false or 'top1', got {out['straight_through']!r}")
     if out["pe_freqs"] is None:
         out["pe_freqs"] = 12 if out["kind"] == "switch" else 4
     for key in ("channels", "hidden", "layers"):

@@ -314,7 +314,8 @@ class MoEField(Field):
             # renormalised only for k > 1, as the authors do: a k = 1 weight of 1 would cut the gate
             # off from the photometric loss
             values, indices = top_k(probs, self.k, self.config.renormalize and self.k > 1)
-            if self.config.gate["straight_through"]:
+            st = self.config.gate["straight_through"]
+            if st is True or (st == "top1" and self.k == 1):
                 # forward: the renormalised weights (1 for k = 1); backward: the raw probabilities'
                 value = values / values.sum(dim=-1, keepdim=True).clamp(min=torch.finfo(values.dtype).tiny)
                 values = value.detach() + (values - values.detach())
