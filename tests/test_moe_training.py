@@ -56,3 +56,17 @@ def test_the_pipeline_boosts_every_family_end_to_end(preset, tmp_path):
     assert top1["psnr"] is not None and top1["gflops_per_image"] > 0
     assert sum(top1["expert_share"].values()) == pytest.approx(1.0)
     assert 0 < top1["gate_flops_share"] < 1 and models["ensemble"]["gate_flops_share"] is None
+
+
+def test_results_split_the_flops_by_part_and_carry_the_mixtures_own_sections(tmp_path):
+    scene = make_scene(n_train=1, n_test=1, size=12)
+    moe = build_moe(dense_experts(), MoEConfig(top_k=1, gate={"resolution": 8}))
+    results = evaluate_field(moe, scene, EvalConfig(occupancy_resolution=8, write_renders=False), out_dir=tmp_path)
+    split = results["cost"]["flops_share_by_part"]
+    assert {"filter", "gate"} <= set(split) and all(k in ("filter", "gate") or k.startswith("expert") for k in split)
+    assert sum(split.values()) == pytest.approx(1.0)
+    # a share of the points for every expert and the pruned ||w||_0, from Field.extra_results
+    assert set(results["metrics"]["point_shares"]) == {"expert0", "expert1", "expert2"}
+    assert results["metrics"]["nonzero_parameters_reachable"] == results["moe"]["pruning"]["nonzero_after"]
+    single = evaluate_field(dense_experts()[0], scene, EvalConfig(occupancy_resolution=8, write_renders=False))
+    assert single["cost"]["flops_share_by_part"] == {"dense": pytest.approx(1.0)} and "moe" not in single
