@@ -507,3 +507,14 @@ def test_by_default_only_top1_is_straight_through_and_false_keeps_the_raw_probab
         want = sum(wi * o for wi, o in zip(w, own))
         # the same weighted sum computed two ways (float32): a few ulps apart
         torch.testing.assert_close(sigma[keep], want, rtol=1e-5, atol=1e-6, msg=f"k={k} {gate}")
+
+
+def test_a_checkpoint_saved_before_straight_through_existed_keeps_the_raw_probability(tmp_path):
+    moe = make_moe(k=1)
+    save_checkpoint(tmp_path / "new.pt", moe)
+    payload = torch.load(tmp_path / "new.pt", weights_only=False)
+    assert payload["field"]["kwargs"]["config"]["gate"]["straight_through"] == "top1"
+    del payload["field"]["kwargs"]["config"]["gate"]["straight_through"]
+    torch.save(payload, tmp_path / "old.pt")
+    old, _ = load_checkpoint(tmp_path / "old.pt")
+    assert old.config.gate["straight_through"] is False

@@ -171,6 +171,8 @@ class MoEField(Field):
             e.cost_name = f"expert{i}"
         self.num_experts = len(experts)
         cfg = MoEConfig.from_any(config)
+        if restored and "straight_through" not in cfg.gate and not cfg.ensemble:
+            cfg.gate["straight_through"] = False  # saved before the option existed: trained with the raw p
         if cfg.gate.get("resolution") is None:
             cfg.gate["resolution"] = auto_gate_resolution(experts[0].resolution()["voxel_grid"])
         self.config = cfg.validated(self.num_experts)
