@@ -27,15 +27,13 @@ def test_fixed_decoders_are_the_default_and_bad_scalings_are_named():
         DenseGridField(AABB, num_voxels=512, decoder_scaling="width")
 
 
-def test_every_gate_and_filter_option_is_settable_from_the_pipeline_config():
-    from pathlib import Path
+def test_the_new_gate_and_filter_options_are_plain_pipeline_overrides():
+    from pipelines.config import compose_config
 
-    import yaml
+    from moenerf.config import MoEConfig
 
-    from moenerf.moe.density_filter import FILTER_DEFAULTS
-    from moenerf.moe.gate import GATE_DEFAULTS
-
-    conf = yaml.safe_load((Path(__file__).resolve().parents[1] / "conf" / "moe" / "default.yaml").read_text())
-    # listed (as null: the core's default), so `moe.gate.<key>=...` works without a '+'
-    assert set(conf["gate"]) == set(GATE_DEFAULTS) and all(v is None for v in conf["gate"].values())
-    assert set(conf["filter"]) == set(FILTER_DEFAULTS) and all(v is None for v in conf["filter"].values())
+    cfg = compose_config(["experiment=tiny", "moe.gate.straight_through=true", "moe.gate.temperature=2.0",
+                          "moe.filter.step=lowest", "expert.kwargs.decoder_scaling=fixed"])
+    moe = MoEConfig.from_any({"top_k": 1, "gate": cfg["moe"]["gate"], "filter": cfg["moe"]["filter"]}).validated(2)
+    assert moe.gate["straight_through"] is True and moe.gate["temperature"] == 2.0 and moe.filter["step"] == "lowest"
+    assert cfg["expert"]["kwargs"]["decoder_scaling"] == "fixed"

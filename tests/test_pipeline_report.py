@@ -110,7 +110,7 @@ def test_the_best_single_expert_is_stated_too():
 
 
 def test_shares_are_what_the_field_reported_and_a_single_model_has_none():
-    from pipelines.stages import expert_shares
+    from pipelines.results import expert_shares
 
     # the mixture reports every expert, a zero share included (tests/test_moe_mixture.py)
     results = {"metrics": {"point_shares": {"expert0": 0.0, "expert1": 0.0, "expert2": 1.0}},
