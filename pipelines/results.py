@@ -8,6 +8,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from pipelines import stats
+
 
 def load_results(path: str | Path) -> dict[str, Any]:
     """A ``results.json`` as a dict; a missing or unreadable file names itself."""
@@ -25,6 +27,9 @@ def summarize_results(results: dict[str, Any]) -> dict[str, Any]:
     out = {"psnr": m["psnr"]["mean"], "ssim": m["ssim"]["mean"], "lpips": m["lpips"]["mean"],
            "gflops_per_image": m["gflops_per_image"], "nonzero_parameters": m["nonzero_parameters"],
            "render_seconds_per_image": results["timings"]["render_seconds_per_image"]}
+    val = (results.get("validation") or {}).get("psnr") or {}
+    if val.get("mean") is not None:
+        out["val_psnr"] = val["mean"]
     for name, share in expert_shares(results).items():
         out[f"share_{name}"] = share
     return out
@@ -52,6 +57,12 @@ def collect_models(models_cfg: list[dict[str, Any]], inputs: dict[str, dict[str,
         cpu = [inputs[t].get("cpu_seconds") for t in m["train"]]
         rec["total_cpu_seconds"] = sum(cpu) if all(c is not None for c in cpu) else None
         rec["key"] = ev.get("key")  # the evaluation's stage key: one model shared by several jobs of a sweep
+        curve = inputs[m["train"][-1]].get("curve")
+        if curve:  # the equal-time control's validation PSNR along its run
+            rec["curve"] = curve
+            rec["time_budget"] = inputs[m["train"][-1]].get("budget")
+            # its training CPU is the curve's end (its stage's CPU also holds the validation renders)
+            rec["total_cpu_seconds"] = curve[-1]["cpu_seconds"]
         out.append(rec)
     return out
 
@@ -59,9 +70,17 @@ def collect_models(models_cfg: list[dict[str, Any]], inputs: dict[str, dict[str,
 def model_record(label: str, role: str, results: dict[str, Any], train_seconds: float | None, total_train_seconds: float | None,
                  run_id: str | None = None) -> dict[str, Any]:
     m = results["metrics"]
+    test_views = [r.get("psnr") for r in results.get("per_image") or []]
+    validation = results.get("validation") or {}
+    val_views = [r.get("psnr") for r in validation.get("per_image") or []]
     return {
         "label": label, "role": role,
         "psnr": m["psnr"]["mean"], "ssim": m["ssim"]["mean"], "lpips": m["lpips"]["mean"],
+        # per-view PSNR on the test views (reported) and the validation views (what selection reads)
+        "psnr_ci": stats.mean_ci(test_views) if test_views else None,
+        "test_psnr_per_view": test_views,
+        "val_psnr": (validation.get("psnr") or {}).get("mean"),
+        "val_psnr_per_view": val_views,
         "nonzero_parameters": m["nonzero_parameters"], "total_parameters": m.get("total_parameters"),
         # a mixture's ||w||_0 after pruning the grid entries no routed test point reads (issue 4);
         # single experts are not pruned, so this row is n/a for them

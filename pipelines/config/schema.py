@@ -20,7 +20,7 @@ Layout of a composed config (``conf/config.yaml`` lists the defaults)::
     train:    pretrain / finetune TrainConfig fields
     eval:     EvalConfig fields (+ whether to evaluate each pretrained expert)
     tracking: MLflow store
-    workdir, cache, seed, threads, progress, baseline, name
+    workdir, cache, seed, threads, progress, baseline, name, controls, equal_time_eval_steps, seeds, jobs
 """
 
 from __future__ import annotations
@@ -159,6 +159,17 @@ class PipelineConf:
     threads: int = 0
     progress: bool = False
     name: Optional[str] = None
+    # the single-expert controls trained next to the mixtures (docs/moe.md, "The comparison protocol")
+    controls: List[str] = field(default_factory=lambda: ["baseline", "restart", "equal_time"])
+    # steps between two validation points of the equal-time control (None: the finetune's steps / 2)
+    equal_time_eval_steps: Optional[int] = None
+    # repeat the whole pipeline once per seed (``seeds=[0,1,2]``); None: the one ``seed``
+    seeds: Optional[List[int]] = None
+    # stages run at once on worker processes (1: in this process, one after another)
+    jobs: int = 1
+
+
+CONTROLS = ("baseline", "restart", "equal_time")
 
 
 # mixture options the plan sets itself (graph.build_plan): the k of each finetune, whether it is
