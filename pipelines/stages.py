@@ -496,8 +496,7 @@ def validation_metrics(field, scene, eval_cfg: dict[str, Any], occupancy=None) -
     cfg = EvalConfig(**{k: v for k, v in eval_cfg.items() if k != "split"})
     split = scene.split("val")
     field.eval()
-    if hasattr(field, "set_filter_step"):
-        field.set_filter_step(render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold).step_size)
+    # render_settings_for lets the field adopt them (Field.adopt_render_settings: a mixture sets its filter's step)
     settings = render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold)
     if isinstance(occupancy, dict):
         occupancy = OccupancyGrid.from_state_dict(occupancy)
