@@ -205,6 +205,7 @@ TABLE_ROWS = [
     ("Render s/img", "render_seconds_per_image", ""),
     ("‖w‖₀ read by the test rays (pruned)", "nonzero_reachable", "params"),
     ("CPU s of the training stages", "total_cpu_seconds", "time"),
+    ("gate share of the GFLOPs", "gate_flops_share", ""), ("points per ray", "samples_per_ray", ""),
 ]
 
 

@@ -36,22 +36,11 @@ def summarize_results(results: dict[str, Any]) -> dict[str, Any]:
 
 
 def expert_shares(results: dict[str, Any]) -> dict[str, float]:
-    """Share of the points each expert evaluated on the test views, from the FLOP meter's point
-    counts (the mixture names its experts' cost components ``expert{i}``)."""
-    points = (results.get("cost") or {}).get("points_by_component_per_image") or {}
-    per_expert: dict[str, float] = {}
-    for comp, n in points.items():
-        head, _, tail = comp.partition(".")
-        if head.startswith("expert") and head[6:].isdigit() and tail in ("forward", ""):
-            per_expert[head] = per_expert.get(head, 0.0) + float(n)
-    total = sum(per_expert.values())
-    if not total:
-        return {}
-    # an expert that was never routed a point records nothing: it still has a share (zero)
-    count = int((results.get("budget") or {}).get("num_experts") or 0)
-    for i in range(count):
-        per_expert.setdefault(f"expert{i}", 0.0)
-    return {k: per_expert[k] / total for k in sorted(per_expert, key=lambda s: int(s[6:]))}
+    """Share of the points each sub-model evaluated on the test views, as the field reported it
+    (``metrics.point_shares``, from ``Field.extra_results``; a mixture lists every expert, an
+    unrouted one with 0); empty for a single model."""
+    shares = (results.get("metrics") or {}).get("point_shares") or {}
+    return {str(k): float(v) for k, v in shares.items()}
 
 
 def collect_models(models_cfg: list[dict[str, Any]], inputs: dict[str, dict[str, Any]], workdir: str | Path) -> list[dict[str, Any]]:
@@ -100,5 +89,9 @@ def model_record(label: str, role: str, results: dict[str, Any], train_seconds: 
         "train_seconds": train_seconds, "total_train_seconds": total_train_seconds,
         "render_seconds_per_image": (results.get("timings") or {}).get("render_seconds_per_image"),
         "expert_share": expert_shares(results),
+        # the FLOP split by part (results.json cost.flops_share_by_part): the gate's share, and
+        # the points per ray the field evaluated, say where a mixture's GFLOPs go
+        "gate_flops_share": ((results.get("cost") or {}).get("flops_share_by_part") or {}).get("gate"),
+        "samples_per_ray": m.get("samples_per_ray"),
         "budget": results.get("budget"), "run_id": run_id,
     }

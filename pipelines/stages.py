@@ -309,8 +309,9 @@ def pretrain_stage(ctx: StageContext) -> dict[str, Any]:
     known = families()
     if cfg["family"] not in known:
         raise ValueError(f"unknown expert family {cfg['family']!r}; known: {', '.join(sorted(known))}")
-    kwargs = known[cfg["family"]].scale_capacity(dict(cfg["kwargs"]), float(cfg["capacity_factor"]))
-    field = build_field(cfg["family"], aabb=scene.aabb.tolist(), **kwargs)
+    # the box goes in before scaling: a family may size itself from it (TensoRF's parameter count)
+    kwargs = known[cfg["family"]].scale_capacity({**cfg["kwargs"], "aabb": scene.aabb.tolist()}, float(cfg["capacity_factor"]))
+    field = build_field(cfg["family"], **kwargs)
     out = _train_and_save(ctx, field, scene, _train_config(cfg["train"], ctx))
     out["kwargs"] = {k: v for k, v in kwargs.items() if k != "aabb"}
     return out
@@ -327,7 +328,6 @@ def _experts(ctx: StageContext) -> tuple[list, list]:
 @register_stage("finetune")
 def finetune_stage(ctx: StageContext) -> dict[str, Any]:
     from moenerf.moe import MoEConfig, build_moe
-    from moenerf.train import render_settings_for
 
     _prepare(ctx)
     cfg = ctx.config
@@ -337,8 +337,6 @@ def finetune_stage(ctx: StageContext) -> dict[str, Any]:
         raise ValueError(f"expected {cfg['num_experts']} pretrained experts, got {len(experts)}")
     train_cfg = _train_config(cfg["train"], ctx)
     moe = build_moe(experts, MoEConfig.from_any(dict(cfg["moe"])), occupancies=occupancies)
-    # the density filter's alpha must be computed for the step the trainer renders with
-    moe.set_filter_step(render_settings_for(moe, scene, train_cfg.step_ratio, train_cfg.skip_threshold).step_size)
     return _train_and_save(ctx, moe, scene, train_cfg)
 
 
@@ -498,8 +496,7 @@ def validation_metrics(field, scene, eval_cfg: dict[str, Any], occupancy=None) -
     cfg = EvalConfig(**{k: v for k, v in eval_cfg.items() if k != "split"})
     split = scene.split("val")
     field.eval()
-    if hasattr(field, "set_filter_step"):
-        field.set_filter_step(render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold).step_size)
+    # render_settings_for lets the field adopt them (Field.adopt_render_settings: a mixture sets its filter's step)
     settings = render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold)
     if isinstance(occupancy, dict):
         occupancy = OccupancyGrid.from_state_dict(occupancy)
@@ -529,10 +526,6 @@ def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
     (model_dep,) = [d for d in ctx.spec.deps if ctx.inputs[d].get("kind") != "scene"]
     field, saved = load_checkpoint(ctx.file(model_dep, "checkpoint"))
     eval_cfg = EvalConfig(**cfg["eval"])
-    if hasattr(field, "set_filter_step"):
-        from moenerf.train import render_settings_for
-
-        field.set_filter_step(render_settings_for(field, scene, eval_cfg.step_ratio, eval_cfg.skip_threshold).step_size)
     training = ctx.inputs[model_dep].get("training")
     extra = {"model": cfg["model"], "budget": cfg["budget"], "training": training,
              "stage": {"name": ctx.spec.name, "key": ctx.spec.key, "model_stage": model_dep, "model_key": ctx.inputs[model_dep]["key"]}}

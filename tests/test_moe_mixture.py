@@ -289,7 +289,9 @@ def test_learned_filter_is_distilled_towards_the_mixture():
     with torch.no_grad():
         moe.density_filter.grid.grid.add_(1.0)  # pull V_D away from the experts: a gap to close
     x, _ = points(300)
-    opt = torch.optim.Adam([moe.density_filter.grid.grid], lr=0.2)
+    # raw V_D is in its voxel's units (softplus(raw) / voxel), so a step of raw moves sigma by
+    # ~1/voxel: lr 0.5 closes the gap in 50 steps (0.2 needs ~150)
+    opt = torch.optim.Adam([moe.density_filter.grid.grid], lr=0.5)
     history = []
     for _ in range(50):
         opt.zero_grad()
@@ -365,7 +367,8 @@ def test_null_options_keep_the_defaults_and_config_mappings_become_dicts():
     cfg = MoEConfig.from_any({"top_k": 1, "weights": None, "gate": {"resolution": [8, 8, 8], "hidden": None}})
     assert cfg.weights == "paper"
     full = cfg.validated(3)
-    assert full.gate["hidden"] == 64 and full.gate["resolution"] == [8, 8, 8]
+    # null: the default, which for the grid gate's width is "sized by the mixture" (still None here)
+    assert full.gate["hidden"] is None and full.gate["layers"] == 1 and full.gate["resolution"] == [8, 8, 8]
     omegaconf = pytest.importorskip("omegaconf")
     conf = omegaconf.OmegaConf.create({"top_k": 2, "gate": {"resolution": [8, 8, 8]}, "filter": {"threshold": None}})
     moe = build_moe(dense_experts(), conf)
@@ -409,3 +412,128 @@ def test_model_agnostic_other_families_with_a_gate_of_their_family(family, grid,
     x, dd = points(50)
     with torch.no_grad():
         assert torch.equal(moe(x, dd)[1], loaded(x, dd)[1])  # checkpoint round trip: exact
+
+
+# ---- the Field hooks: the mixture needs no special case above the Field contract ----------------
+class _Scene:
+    near, far, background = 0.1, 6.0, (1.0, 1.0, 1.0)
+
+
+def test_adopted_render_settings_make_the_renderers_skip_the_filter_run_once():
+    from moenerf.train import render_settings_for
+
+    o, d = rays(64)
+    direct = make_moe(k=2).eval()
+    st = render_settings_for(direct, _Scene(), 0.5, 1e-4)  # the trainer's and evaluator's way
+    adopted = copy.deepcopy(direct)
+    adopted.adopt_render_settings(st)
+    # before the hook, forward filters again what the renderer's skip already filtered
+    direct._renderer_filters = False
+    with cost.FlopMeter() as twice, torch.no_grad():
+        a = render_rays(direct, o, d, st)
+    with cost.FlopMeter() as once, torch.no_grad():
+        b = render_rays(adopted, o, d, st)
+    samples = len(b.samples)
+    assert samples > 0 and once.points["filter"] < twice.points["filter"]
+    # once: V_D runs on the samples the skip sees and on nothing else
+    assert twice.points["filter"] == once.points["filter"] + len(a.samples)
+    # and nothing else changed: the same points reach the same experts, the same pixels come out
+    assert {k: v for k, v in once.points.items() if k != "filter"} == {k: v for k, v in twice.points.items() if k != "filter"}
+    assert torch.equal(a.rgb, b.rgb) and torch.equal(a.opacity, b.opacity)
+    stats = adopted.routing_stats()
+    assert stats["points"] == once.points["filter"] and 0 < stats["points_kept"] <= stats["points"]
+
+
+def test_a_learned_filter_stays_in_forward():
+    moe = make_moe(k=1, filter={"learned": True}).train()
+    moe.adopt_render_settings(settings(0.05))
+    assert moe._renderer_filters is False
+
+
+@pytest.mark.parametrize("choice,expert", [("finest", 2), ("lowest", 0), ("source", 0), (1, 1)])
+def test_the_sampling_step_is_counted_in_the_chosen_experts_voxels(choice, expert):
+    from moenerf.render import step_from_voxels
+    from moenerf.train import render_settings_for
+
+    moe = make_moe(k=1, filter={"step": choice})
+    st = render_settings_for(moe, _Scene(), 0.5, 1e-4)
+    want = step_from_voxels(moe.aabb, moe.experts[expert].resolution()["voxel_grid"], 0.5)
+    assert st.step_size == pytest.approx(want, rel=1e-6) and moe.filter_step == st.step_size
+    assert st.skip_threshold == moe.density_filter.threshold
+
+
+def test_bad_step_choice_is_named():
+    with pytest.raises(ValueError, match="density-filter step"):
+        make_moe(filter={"step": "middle"})
+    with pytest.raises(ValueError, match="out of range"):
+        make_moe(filter={"step": 7}).step_expert()
+
+
+def test_extra_results_carry_routing_pruning_and_a_share_for_every_expert():
+    from moenerf.train import render_settings_for
+
+    moe = make_moe(k=1).eval()
+    force_gate(moe, [0.0, 9.0, 0.0])  # every point to expert1
+    st = render_settings_for(moe, _Scene(), 0.5, 1e-4)
+    moe.begin_evaluation()
+    o, d = rays(32)
+    with torch.no_grad():
+        render_rays(moe, o, d, st)
+    extra = moe.extra_results((o, d), st, None, 4096)
+    assert extra["metrics"]["point_shares"] == {"expert0": 0.0, "expert1": 1.0, "expert2": 0.0}
+    assert extra["metrics"]["nonzero_parameters_reachable"] == extra["moe"]["pruning"]["nonzero_after"]
+    assert extra["moe"]["routing"]["evaluations_per_expert"][1] > 0
+    moe.begin_evaluation()
+    assert moe.routing_stats()["points"] == 0
+
+
+@pytest.mark.parametrize("st", [True, "top1"])
+def test_straight_through_top1_gives_the_expert_unscaled_and_still_trains_the_gate(st):
+    moe = make_moe(k=1, gate={"resolution": 8, "straight_through": st}).train()
+    force_gate(moe, [0.0, 1.0, 0.0])  # expert1 wins with p = e / (2 + e) ~ 0.58 < 1
+    with torch.no_grad():
+        last = moe.gate.mlp[-1]
+        last.weight.normal_(0.0, 1e-3)  # a gradient path from the features, still expert1 everywhere
+    x, d = points(300)
+    rgb, sigma = moe(x, d)
+    keep = sigma > 0
+    assert keep.any()
+    with torch.no_grad():
+        rgb1, sigma1 = moe.experts[1](x[keep], d[keep])
+    # weight 1 in the forward pass: the expert's own output, not p times it (tolerance: the
+    # weight is 1 + (p - p) in float32, exact to a few ulps)
+    torch.testing.assert_close(sigma[keep], sigma1, rtol=1e-6, atol=0)
+    torch.testing.assert_close(rgb[keep], rgb1, rtol=1e-6, atol=1e-7)
+    moe.collect_reports()
+    (rgb.sum() + sigma.sum()).backward()
+    assert moe.gate.mlp[-1].weight.grad.abs().sum() > 0  # the photometric path reaches the gate
+
+
+def test_by_default_only_top1_is_straight_through_and_false_keeps_the_raw_probability():
+    x, d = points(200)
+    for k, gate, st in [(2, {}, False), (2, {"straight_through": True}, True), (1, {"straight_through": False}, False),
+                        (1, {}, True)]:
+        moe = make_moe(k=k, gate={"resolution": 8, **gate}).eval()
+        force_gate(moe, [0.0, 1.0, 0.5])  # expert1 first, expert2 second, everywhere
+        p = torch.softmax(torch.tensor([0.0, 1.0, 0.5]), dim=0)
+        with torch.no_grad():
+            _, sigma = moe(x, d)
+            keep = sigma > 0
+            own = [moe.experts[i].density(x[keep]) for i in (1, 2)]
+        w = p[1:3] if k == 2 else p[1:2]
+        if st:
+            w = w / w.sum()  # forward weights renormalised (1 for k = 1)
+        want = sum(wi * o for wi, o in zip(w, own))
+        # the same weighted sum computed two ways (float32): a few ulps apart
+        torch.testing.assert_close(sigma[keep], want, rtol=1e-5, atol=1e-6, msg=f"k={k} {gate}")
+
+
+def test_a_checkpoint_saved_before_straight_through_existed_keeps_the_raw_probability(tmp_path):
+    moe = make_moe(k=1)
+    save_checkpoint(tmp_path / "new.pt", moe)
+    payload = torch.load(tmp_path / "new.pt", weights_only=False)
+    assert payload["field"]["kwargs"]["config"]["gate"]["straight_through"] == "top1"
+    del payload["field"]["kwargs"]["config"]["gate"]["straight_through"]
+    torch.save(payload, tmp_path / "old.pt")
+    old, _ = load_checkpoint(tmp_path / "old.pt")
+    assert old.config.gate["straight_through"] is False
