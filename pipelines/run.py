@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from pipelines.config import ConfigValidationError, flatten, validate
+from pipelines.executor import _run_parallel
 from pipelines.graph import Plan, build_plan
 
 SWEEP_RUN_ENV = "MOENERF_SWEEP_RUN_ID"
@@ -112,7 +113,7 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
 
 
 def comparison_rows(models: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    from pipelines.report import comparisons
+    from pipelines.compare import comparisons
 
     return comparisons(models) if models else []
 
@@ -129,7 +130,7 @@ def run_seeds(configs: list[dict[str, Any]], out_dir: str | Path, *, extra_artif
     """Repeat the pipeline once per config of ``configs`` (the same settings under different seeds)
     and write the across-seed report into ``out_dir``.  With tracking, one MLflow run holds the
     seeds' pipeline runs as children and the across-seed report as artifacts."""
-    from pipelines.report import seeds_table, write_seeds_report
+    from pipelines.sweep_report import seeds_table, write_seeds_report
     from pipelines.tracking import Tracker, resolve_tracking
 
     first = validate(configs[0])
@@ -230,90 +231,6 @@ def _stage_line(name: str, out: dict[str, Any], seconds: float) -> str:
     return f"[{name}] {'reused from cache' if out.get('cached') else f'ran in {seconds:.1f} s'}"
 
 
-# the start method of the stage workers: a fresh interpreter each (forking a process whose torch
-# already started OpenMP threads can deadlock); tests that inject fake stages use "fork"
-MP_START_METHOD = "spawn"
-# which ready stage a free worker takes first: the long trainings that others wait for, the
-# highest expert (the slowest pretraining) first, the evaluations when nothing else is ready
-_PRIORITY = {"scene": 0, "pretrain": 1, "finetune": 2, "baseline": 2, "equal_time": 2, "restart": 3, "evaluate": 4, "report": 5}
-
-
-class _WorkerStageError(RuntimeError):
-    """A stage's failure as it crosses the process boundary (StageFailed does not pickle)."""
-
-    def __init__(self, stage: str, text: str) -> None:
-        super().__init__(text)
-        self.stage, self.text = stage, text
-
-    def __reduce__(self):
-        return (_WorkerStageError, (self.stage, self.text))
-
-
-def _warm_worker() -> None:
-    """Import what every stage needs before the first stage starts its CPU clock, so no stage's
-    CPU seconds hold a worker's start-up (the equal-time control compares CPU seconds)."""
-    import torch  # noqa: F401
-
-    import moenerf.evaluate  # noqa: F401
-    import moenerf.moe  # noqa: F401
-    import moenerf.train  # noqa: F401
-    import pipelines.stages  # noqa: F401
-    import pipelines.tracking  # noqa: F401
-
-
-def _stage_in_worker(spec: dict[str, Any], inputs: dict[str, dict[str, Any]], workdir: str, tracking, cache: bool) -> dict[str, Any]:
-    from pipelines.stages import StageFailed, run_stage
-
-    try:
-        return run_stage(spec, inputs, workdir, tracking, cache=cache)
-    except StageFailed as exc:
-        cause = exc.__cause__ or exc
-        raise _WorkerStageError(exc.stage, f"{type(cause).__name__}: {str(cause).splitlines()[0] if str(cause) else ''}") from None
-
-
-def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path, tracking, cache: bool, jobs: int, threads: int,
-                  on_done) -> None:
-    """Run the plan's stages on ``jobs`` worker processes, each stage as soon as its inputs are
-    done.  Each stage gets ``threads`` torch threads (0: the cores this process may use, divided
-    among the workers), the same for every stage, so the stages' CPU seconds stay comparable."""
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
-    from pipelines.stages import StageFailed
-
-    per_stage = threads or max(1, len(os.sched_getaffinity(0)) // jobs)
-    pending = list(plan.stages)
-    order = {s.name: i for i, s in enumerate(plan.stages)}
-    running: dict[Any, tuple[Any, float]] = {}
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context(MP_START_METHOD),
-                                initializer=_warm_worker if MP_START_METHOD != "fork" else None) as pool:
-        try:
-            while pending or running:
-                ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),
-                               key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind == "pretrain" else order[s.name]))
-                for spec in ready[: jobs - len(running)]:
-                    pending.remove(spec)
-                    d = spec.to_dict()
-                    d["runtime"] = {**d.get("runtime", {}), "threads": per_stage}
-                    fut = pool.submit(_stage_in_worker, d, {n: outputs[n] for n in spec.deps}, str(workdir), tracking, cache)
-                    running[fut] = (spec, time.perf_counter())
-                if not running:
-                    raise RuntimeError(f"stages {[s.name for s in pending]} wait for inputs that no stage produces")
-                done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
-                for fut in done:
-                    spec, t0 = running.pop(fut)
-                    try:
-                        out = fut.result()
-                    except _WorkerStageError as exc:
-                        raise StageFailed(exc.stage, RuntimeError(exc.text)) from None
-                    outputs[spec.name] = out
-                    on_done(spec.name, out, time.perf_counter() - t0)
-        except BaseException:
-            for fut in running:
-                fut.cancel()
-            raise
-
-
 def steps_executed(summary: dict[str, Any]) -> int:
     """Optimisation steps this pipeline actually ran (cached stages count zero)."""
     return sum(int(s.get("steps_run") or 0) for s in summary["stages"].values() if not s["cached"])
@@ -346,7 +263,7 @@ def _hydra_main():
         hydra_files = sorted((out_dir / hc.output_subdir).glob("*.yaml")) if hc.output_subdir else []
         echo = lambda s: print(s, flush=True)  # noqa: E731
         if plain.get("seeds"):
-            from pipelines.report import seeds_summary_text
+            from pipelines.sweep_report import seeds_summary_text
 
             configs = []
             for seed in plain["seeds"]:
@@ -410,7 +327,7 @@ class SweepCallback(Callback):
     def on_multirun_end(self, config, **kwargs) -> None:
         from omegaconf import OmegaConf
 
-        from pipelines.report import write_sweep_report
+        from pipelines.sweep_report import write_sweep_report
 
         os.environ.pop(SWEEP_RUN_ENV, None)
         sweep_dir = Path(str(OmegaConf.select(config, "hydra.sweep.dir")))

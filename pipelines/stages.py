@@ -10,7 +10,9 @@ its last checkpoint (its folder is a function of its key).
 
 Stage kinds are a registry (``kind -> callable(StageContext) -> dict``) so tests and
 other front ends can inject their own functions (:func:`override_stages`).  The real
-ones import torch lazily: importing this module stays cheap.
+ones live in :mod:`pipelines.train_stages` and :mod:`pipelines.eval_stages` (imported at the
+bottom, so importing this module registers them) and import torch lazily: importing this
+module stays cheap.
 """
 
 from __future__ import annotations
@@ -18,9 +20,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
-import math
 import random
-import shutil
 import time
 import uuid
 from dataclasses import dataclass
@@ -275,274 +275,10 @@ def _train_and_save(ctx: StageContext, field, scene, train_cfg) -> dict[str, Any
     return _training_outputs(res, ctx.stage_dir / FIELD_NAME, ctx.stage_dir)
 
 
-# ---- the real stages -----------------------------------------------------------------------------------------
-@register_stage("scene")
-def scene_stage(ctx: StageContext) -> dict[str, Any]:
-    """A dataset folder is used where it is; a simulated scene is rendered into the stage folder
-    from the spec in the config (not from a file that could change under the key)."""
-    cfg = ctx.config
-    if cfg["kind"] == "dataset":
-        return {"files": {"dataset": cfg["path"]}, "scene": cfg["name"]}
-    from moenerf.data.simulate import simulate
-
-    spec = {"name": cfg["name"], "kind": "simulated", "simulator": cfg["simulator"]}
-    out = ctx.stage_dir / "dataset"
-    if out.exists():  # a previous attempt died mid-write: simulation is deterministic, start over
-        shutil.rmtree(out)
-    tmp = ctx.stage_dir / "dataset.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    simulate(spec, tmp, **cfg.get("simulate", {}))
-    tmp.rename(out)
-    (ctx.stage_dir / "scene.json").write_text(json.dumps(spec, indent=2))
-    ctx.log_artifact(ctx.stage_dir / "scene.json")
-    return {"files": {"dataset": out}, "scene": cfg["name"]}
-
-
-@register_stage("pretrain")
-def pretrain_stage(ctx: StageContext) -> dict[str, Any]:
-    from moenerf.fields import build_field, families
-
-    _prepare(ctx)
-    cfg = ctx.config
-    scene = _scene(ctx)
-    known = families()
-    if cfg["family"] not in known:
-        raise ValueError(f"unknown expert family {cfg['family']!r}; known: {', '.join(sorted(known))}")
-    # the box goes in before scaling: a family may size itself from it (TensoRF's parameter count)
-    kwargs = known[cfg["family"]].scale_capacity({**cfg["kwargs"], "aabb": scene.aabb.tolist()}, float(cfg["capacity_factor"]))
-    field = build_field(cfg["family"], **kwargs)
-    out = _train_and_save(ctx, field, scene, _train_config(cfg["train"], ctx))
-    out["kwargs"] = {k: v for k, v in kwargs.items() if k != "aabb"}
-    return out
-
-
-def _experts(ctx: StageContext) -> tuple[list, list]:
-    """The pretrained experts and the occupancy grids they were trained with."""
-    from moenerf.fields.checkpoint import load_checkpoint
-
-    loaded = [load_checkpoint(ctx.file(d, "checkpoint")) for d in ctx.dep_of_kind("pretrain")]
-    return [field for field, _ in loaded], [extra.get("occupancy") for _, extra in loaded]
-
-
-@register_stage("finetune")
-def finetune_stage(ctx: StageContext) -> dict[str, Any]:
-    from moenerf.moe import MoEConfig, build_moe
-
-    _prepare(ctx)
-    cfg = ctx.config
-    scene = _scene(ctx)
-    experts, occupancies = _experts(ctx)
-    if len(experts) != cfg["num_experts"]:
-        raise ValueError(f"expected {cfg['num_experts']} pretrained experts, got {len(experts)}")
-    train_cfg = _train_config(cfg["train"], ctx)
-    moe = build_moe(experts, MoEConfig.from_any(dict(cfg["moe"])), occupancies=occupancies)
-    return _train_and_save(ctx, moe, scene, train_cfg)
-
-
-@register_stage("baseline")
-def baseline_stage(ctx: StageContext) -> dict[str, Any]:
-    """The highest-resolution expert keeps training: its pretraining state (optimizer, step,
-    occupancy) continues for ``extra_steps`` more steps, so the baseline has the same
-    iteration budget as the MoE's finetune on top of that expert's pretraining."""
-    from moenerf.fields.checkpoint import load_checkpoint
-
-    _prepare(ctx)
-    cfg = ctx.config
-    scene = _scene(ctx)
-    (expert_dep,) = ctx.dep_of_kind("pretrain")
-    state = ctx.stage_dir / "checkpoint.pt"
-    if not state.is_file():
-        tmp = state.with_suffix(".copy")
-        shutil.copyfile(ctx.file(expert_dep, "training_state"), tmp)
-        tmp.replace(state)
-    field, _ = load_checkpoint(ctx.file(expert_dep, "checkpoint"))
-    pretraining = ctx.inputs[expert_dep]["training"]
-    steps = int(pretraining["final_step"]) + int(cfg["extra_steps"])
-    out = _train_and_save(ctx, field, scene, _train_config(cfg["train"], ctx, steps=steps))
-    # the resumed state carries the pretraining's clock: this stage's own time is the extension
-    prior = float(pretraining.get("train_seconds") or 0.0)
-    out["training"]["pretrain_seconds"] = prior
-    out["training"]["train_seconds"] = max(0.0, out["training"]["train_seconds"] - prior)
-    return out
-
-
-@register_stage("restart")
-def restart_stage(ctx: StageContext) -> dict[str, Any]:
-    """The restart control: the highest expert through exactly what the finetune stage does to a
-    mixture -- a fresh optimizer, the finetune's TrainConfig (steps, LR schedule from 1.0x,
-    batch, seed, occupancy refreshes, losses) -- without a gate: an M=1 "mixture".  It starts
-    from the expert's weights only, never from its pretraining's optimizer state or step."""
-    from moenerf.fields.checkpoint import load_checkpoint
-
-    _prepare(ctx)
-    scene = _scene(ctx)
-    (expert_dep,) = ctx.dep_of_kind("pretrain")
-    field, _ = load_checkpoint(ctx.file(expert_dep, "checkpoint"))
-    out = _train_and_save(ctx, field, scene, _train_config(ctx.config["train"], ctx))
-    out["training"]["pretrain_seconds"] = float(ctx.inputs[expert_dep]["training"].get("train_seconds") or 0.0)
-    return out
-
-
-def moe_cpu_budget(inputs: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """The CPU seconds of the most expensive mixture among ``inputs``: every pretraining plus
-    its own finetune (what the equal-time control must match)."""
-    pre = [o for o in inputs.values() if o.get("kind") == "pretrain"]
-    fts = {n: o for n, o in inputs.items() if o.get("kind") == "finetune"}
-    if not fts:
-        raise ValueError("the equal-time control needs at least one finetuned mixture to match")
-    pre_cpu = sum(float(o.get("cpu_seconds") or 0.0) for o in pre)
-    per = {n: pre_cpu + float(o.get("cpu_seconds") or 0.0) for n, o in fts.items()}
-    worst = max(per, key=per.get)
-    return {"cpu_seconds": per[worst], "stage": worst, "per_mixture": per, "pretrain_cpu_seconds": pre_cpu}
-
-
-@register_stage("equal_time")
-def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
-    """The equal-time control: the baseline's run (expert M-1, optimizer state and all) keeps
-    training, at the baseline's per-step LR decay, until the expert's training CPU seconds
-    (its pretraining + the baseline's extension + this stage's training) equal the most
-    expensive mixture's (the pretraining of every expert + its finetune).  Every
-    ``eval_every_steps`` it renders the validation views: the single-expert PSNR-vs-time curve.
-    Resumable: the curve so far is in ``curve.json`` next to the training checkpoint."""
-    from moenerf.fields.checkpoint import load_checkpoint
-    from moenerf.train import CHECKPOINT_NAME, TrainConfig
-
-    _prepare(ctx)
-    cfg = ctx.config
-    scene = _scene(ctx)
-    baseline = ctx.inputs[_baseline_dep(ctx)]
-    top = ctx.inputs[ctx.dep_of_kind("pretrain")[-1]]
-    budget = moe_cpu_budget(ctx.inputs)
-    start_cpu = float(top.get("cpu_seconds") or 0.0) + float(baseline.get("cpu_seconds") or 0.0)
-    start_wall = float(top["training"].get("train_seconds") or 0.0) + float(baseline["training"].get("train_seconds") or 0.0)
-    base_steps = int(cfg["base_steps"])
-    lr_decay = float(cfg["train"].get("lr_decay") or TrainConfig.lr_decay)
-    every = int(cfg["eval_every_steps"])
-
-    state = ctx.stage_dir / CHECKPOINT_NAME
-    curve_path = ctx.stage_dir / "curve.json"
-    if not state.is_file() or not curve_path.is_file():
-        tmp = state.with_suffix(".copy")
-        shutil.copyfile(ctx.file(_baseline_dep(ctx), "training_state"), tmp)
-        tmp.replace(state)
-        field, saved = load_checkpoint(ctx.file(_baseline_dep(ctx), "checkpoint"))
-        step = int(baseline["training"]["final_step"])
-        val = validation_metrics(field, scene, cfg["eval"], saved.get("occupancy"))
-        curve = [{"step": step, "cpu_seconds": start_cpu, "wall_seconds": start_wall,
-                  "val_psnr": (val or {}).get("psnr", {}).get("mean")}]
-        _write_json(curve_path, curve)
-    curve = json.loads(curve_path.read_text())
-    step = int(curve[-1]["step"])
-    field, _ = load_checkpoint(ctx.file(_baseline_dep(ctx), "checkpoint"))  # train_field resumes the state in the stage folder
-    res = None
-    while curve[-1]["cpu_seconds"] < budget["cpu_seconds"]:
-        remaining = budget["cpu_seconds"] - curve[-1]["cpu_seconds"]
-        chunk = every
-        if len(curve) > 1:  # the last chunk stops near the budget instead of overshooting by a chunk
-            per_step = (curve[-1]["cpu_seconds"] - curve[-2]["cpu_seconds"]) / max(1, curve[-1]["step"] - curve[-2]["step"])
-            chunk = max(1, min(every, math.ceil(remaining / max(per_step, 1e-9))))
-        target = step + chunk
-        # lr_decay ** (step / steps) with lr_decay' = lr_decay ** (target / base_steps): the LR at
-        # every step is lr_decay ** (step / base_steps), the baseline's own per-step decay, so the
-        # chunks join into one run
-        train_cfg = _train_config(cfg["train"], ctx, steps=target, lr_decay=lr_decay ** (target / base_steps))
-        cpu0, wall0 = time.process_time(), time.perf_counter()
-        res = _train(ctx, field, scene, train_cfg)
-        cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
-        step, field = res.final_step, res.field
-        occ = res.occupancy.state_dict() if res.occupancy is not None else None
-        val = validation_metrics(res.field, scene, cfg["eval"], occ)
-        curve.append({"step": step, "cpu_seconds": curve[-1]["cpu_seconds"] + cpu, "wall_seconds": curve[-1]["wall_seconds"] + wall,
-                      "val_psnr": (val or {}).get("psnr", {}).get("mean")})
-        _write_json(curve_path, curve)
-        ctx.log_metrics(step, {"val_psnr": curve[-1]["val_psnr"] or float("nan"), "train_cpu_seconds": curve[-1]["cpu_seconds"]})
-    if res is None:  # nothing left to train (the budget was reached before, or by the baseline): reload the state
-        res = _train(ctx, field, scene, _train_config(cfg["train"], ctx, steps=step, lr_decay=lr_decay ** (step / base_steps)))
-    out = _save_field(ctx, res.field, res.final_step, res.occupancy.state_dict() if res.occupancy is not None else None)
-    out["training"] = {"start_step": int(curve[0]["step"]), "steps_run": step - int(curve[0]["step"]), "final_step": step,
-                       "train_seconds": curve[-1]["wall_seconds"] - start_wall}
-    out["training"]["train_cpu_seconds"] = curve[-1]["cpu_seconds"] - start_cpu
-    out["curve"] = curve
-    out["budget"] = budget
-    ctx.log_artifact(curve_path)
-    return out
-
-
-def _baseline_dep(ctx: StageContext) -> str:
-    return next(d for d in ctx.spec.deps if ctx.inputs[d].get("kind") == "baseline")
-
-
 def _write_json(path: Path, obj: Any) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(obj, indent=2))
     tmp.replace(path)
-
-
-def validation_metrics(field, scene, eval_cfg: dict[str, Any], occupancy=None) -> dict[str, Any] | None:
-    """PSNR of every validation view (what model selection reads), rendered as the evaluation
-    renders (same step, skip threshold and empty-space grid).  None when the scene has no
-    validation views.  Cheaper than the test evaluation: no LPIPS, FLOP meter or renders."""
-    import torch
-
-    from moenerf.evaluate import EvalConfig, build_eval_occupancy
-    from moenerf.metrics import psnr
-    from moenerf.occupancy import OccupancyGrid
-    from moenerf.render import render_image
-    from moenerf.train import render_settings_for
-
-    if "val" not in scene.splits or scene.split("val").num_images == 0:
-        return None
-    cfg = EvalConfig(**{k: v for k, v in eval_cfg.items() if k != "split"})
-    split = scene.split("val")
-    field.eval()
-    # render_settings_for lets the field adopt them (Field.adopt_render_settings: a mixture sets its filter's step)
-    settings = render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold)
-    if isinstance(occupancy, dict):
-        occupancy = OccupancyGrid.from_state_dict(occupancy)
-    if occupancy is None:
-        occupancy = build_eval_occupancy(field, settings, cfg.occupancy_resolution)
-    origins, dirs = split.rays()
-    rows = []
-    H, W = split.height, split.width
-    with torch.no_grad():
-        for i in range(split.num_images):
-            out = render_image(field, origins[i].to(field.aabb.device), dirs[i].to(field.aabb.device), settings, occupancy, cfg.chunk)
-            pred = out["rgb"].reshape(H, W, 3).clamp(0, 1).float().cpu().numpy()
-            rows.append({"name": split.names[i], "psnr": psnr(pred, split.images[i].numpy())})
-    vals = [r["psnr"] for r in rows]
-    mean = sum(vals) / len(vals)
-    return {"split": "val", "num_images": len(rows), "psnr": {"mean": mean}, "per_image": rows}
-
-
-@register_stage("evaluate")
-def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
-    from moenerf.evaluate import EvalConfig, evaluate_field
-    from moenerf.fields.checkpoint import load_checkpoint
-
-    _prepare(ctx)
-    cfg = ctx.config
-    scene = _scene(ctx)
-    (model_dep,) = [d for d in ctx.spec.deps if ctx.inputs[d].get("kind") != "scene"]
-    field, saved = load_checkpoint(ctx.file(model_dep, "checkpoint"))
-    eval_cfg = EvalConfig(**cfg["eval"])
-    training = ctx.inputs[model_dep].get("training")
-    extra = {"model": cfg["model"], "budget": cfg["budget"], "training": training,
-             "stage": {"name": ctx.spec.name, "key": ctx.spec.key, "model_stage": model_dep, "model_key": ctx.inputs[model_dep]["key"]}}
-    evaluate_field(field, scene, eval_cfg, ctx.stage_dir, extra=extra, occupancy=saved.get("occupancy"))
-    results = json.loads((ctx.stage_dir / "results.json").read_text())  # as written (plain JSON types)
-    # the validation views (what selection reads) go into the same file; rendering is deterministic,
-    # so their order after the test views changes nothing
-    results["validation"] = validation_metrics(field, scene, cfg["eval"], saved.get("occupancy"))
-    results["protocol"]["comparison"] = COMPARISON_PROTOCOL
-    _write_json(ctx.stage_dir / "results.json", results)
-    summary = summarize_results(results)
-    ctx.log_summary({k: v for k, v in summary.items() if v is not None})
-    ctx.log_artifact(ctx.stage_dir / "results.json")
-    if (ctx.stage_dir / "renders").is_dir():
-        ctx.log_artifact(ctx.stage_dir / "renders", "renders")
-    return {"files": {"results": ctx.stage_dir / "results.json", "renders": ctx.stage_dir / "renders"},
-            "model": cfg["model"], "metrics": summary}
 
 
 COMPARISON_PROTOCOL = {
@@ -565,12 +301,6 @@ COMPARISON_PROTOCOL = {
 }
 
 
-@register_stage("report")
-def report_stage(ctx: StageContext) -> dict[str, Any]:
-    from pipelines.report import collect_models, write_report
 
-    models = collect_models(ctx.config["models"], ctx.inputs, ctx.workdir)
-    files = write_report(models, ctx.config["meta"], ctx.stage_dir)
-    for path in files.values():
-        ctx.log_artifact(path, "report")
-    return {"files": files, "models": models}
+# the real stages register themselves on import; last, so that the names above exist when they import them
+from pipelines import eval_stages, train_stages  # noqa: E402,F401

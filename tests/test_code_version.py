@@ -40,6 +40,10 @@ def test_the_closure_holds_what_stages_compute_with_and_not_what_only_reports():
     assert {"moenerf.fields.dense_grid", "moenerf.fields.tensorf", "moenerf.fields.hash_grid"} <= mods
     assert "moenerf" in mods and "moenerf.data" in mods  # the packages whose __init__ runs
     assert not mods & {"pipelines.report", "pipelines.tracking", "pipelines.cache", "pipelines.graph", "moenerf.cli"}
+    # the stage functions live in their own modules (imported by the runner to register them); what only
+    # reports or plots stays out
+    assert {"pipelines.train_stages", "pipelines.eval_stages"} <= mods
+    assert not mods & {"pipelines.compare", "pipelines.plots", "pipelines.sweep_report", "pipelines.executor"}
 
 
 def test_editing_an_imported_module_changes_every_key_and_an_unrelated_one_does_not(monkeypatch, fresh):
@@ -70,8 +74,13 @@ def test_a_module_a_stage_starts_importing_joins_the_key(monkeypatch, fresh):
 
 def test_the_report_hash_follows_the_report_module_only(monkeypatch, fresh):
     stage, report = cv.stage_code_hash(), cv.report_code_hash()
-    _edit(monkeypatch, "pipelines.report")
-    assert cv.report_code_hash() != report and cv.stage_code_hash() == stage
+    with monkeypatch.context() as m:
+        _edit(m, "pipelines.report")
+        assert cv.report_code_hash() != report and cv.stage_code_hash() == stage
+    assert cv.report_code_hash() == report
+    with monkeypatch.context() as m:  # what the report's numbers come from is part of it
+        _edit(m, "pipelines.compare")
+        assert cv.report_code_hash() != report and cv.stage_code_hash() == stage
 
 
 def test_what_counts_as_an_import():

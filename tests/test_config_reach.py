@@ -113,7 +113,7 @@ def _stop_training(monkeypatch):
 
 
 def test_every_train_field_is_a_hydra_override_that_reaches_the_trainer(monkeypatch, tmp_path):
-    from pipelines.stages import pretrain_stage
+    from pipelines.train_stages import pretrain_stage
 
     _stop_training(monkeypatch)
     pre, fine = values_for(TrainConfig), values_for(TrainConfig)
@@ -138,8 +138,8 @@ def _finetune(spec, monkeypatch, tmp_path) -> dict[str, Any]:
     """Run the finetune stage up to the trainer, with stand-in experts and mixture."""
     import moenerf.moe
     import moenerf.train
-    import pipelines.stages
-    from pipelines.stages import finetune_stage
+    import pipelines.train_stages
+    from pipelines.train_stages import finetune_stage
 
     _stop_training(monkeypatch)
     seen: dict[str, Any] = {}
@@ -150,7 +150,7 @@ def _finetune(spec, monkeypatch, tmp_path) -> dict[str, Any]:
 
     monkeypatch.setattr(moenerf.moe, "build_moe", fake_build_moe)
     monkeypatch.setattr(moenerf.train, "render_settings_for", lambda *a, **k: SimpleNamespace(step_size=0.1))
-    monkeypatch.setattr(pipelines.stages, "_experts", lambda ctx: (["e0", "e1"], [None, None]))
+    monkeypatch.setattr(pipelines.train_stages, "_experts", lambda ctx: (["e0", "e1"], [None, None]))
     inputs = {**SCENE_INPUT, **{d: {"kind": "pretrain", "key": d, "files": {}} for d in spec.deps if d != "scene"}}
     with pytest.raises(Captured) as got:
         finetune_stage(_context(spec, inputs, tmp_path))
@@ -182,7 +182,7 @@ def test_every_moe_field_is_a_hydra_override_that_reaches_the_mixture(monkeypatc
 def test_every_eval_field_is_a_hydra_override_that_reaches_the_evaluator(monkeypatch, tmp_path):
     import moenerf.evaluate
     import moenerf.fields.checkpoint
-    from pipelines.stages import evaluate_stage
+    from pipelines.eval_stages import evaluate_stage
 
     values = values_for(EvalConfig)
     plan = _plan([f"eval.{k}={hydra_value(v)}" for k, v in values.items()])

@@ -11,7 +11,7 @@ from pipeline_support import fake_stages  # noqa: F401  (fixture)
 from pipelines import stats
 from pipelines.config import ConfigValidationError, compose_config
 from pipelines.graph import BASELINE, EQUAL_TIME, RESTART, build_plan
-from pipelines.report import best_control, best_single, comparisons, marginal_costs, reference, time_to_match
+from pipelines.compare import best_control, best_single, comparisons, marginal_costs, reference, time_to_match
 from pipelines.run import objective
 
 
@@ -239,7 +239,7 @@ def test_seeds_repeat_the_pipeline_and_report_the_spread(tmp_path, fake_stages):
 
 
 def test_a_multirun_over_seed_gets_the_across_seed_table(tmp_path):
-    from pipelines.report import write_sweep_report
+    from pipelines.sweep_report import write_sweep_report
 
     def job(seed, gain):
         models = [_m("baseline", "baseline", 30.0, 30.0), _m("restart", "control", 29.0, 29.5),

@@ -3,14 +3,9 @@ and the sweep view over lambda x M."""
 
 import pytest
 
-from pipelines.report import (
-    marginal_costs,
-    pareto_front,
-    summary_text,
-    table_markdown,
-    write_report,
-    write_sweep_report,
-)
+from pipelines.compare import marginal_costs, pareto_front
+from pipelines.report import summary_text, table_markdown, write_report
+from pipelines.sweep_report import write_sweep_report
 
 
 def _model(label, role, psnr, gflops, total, train=None, share=None, key=None):

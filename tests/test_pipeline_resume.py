@@ -15,7 +15,8 @@ from pipeline_support import mlflow_template, sqlite_tracking, wait_for  # noqa:
 
 from pipelines.config import compose_config
 from pipelines.graph import build_plan
-from pipelines.stages import StageFailed, override_stages, pretrain_stage, run_stage
+from pipelines.stages import StageFailed, override_stages, run_stage
+from pipelines.train_stages import pretrain_stage
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow

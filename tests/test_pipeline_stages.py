@@ -177,9 +177,9 @@ def test_a_run_left_running_by_a_dead_process_is_marked_failed(base_cfg, tmp_pat
 
 
 def test_stages_on_two_worker_processes_give_the_same_pipeline(base_cfg, tmp_path, fake_stages, monkeypatch):
-    import pipelines.run as run
+    import pipelines.executor as executor
 
-    monkeypatch.setattr(run, "MP_START_METHOD", "fork")  # the workers inherit the injected fake stages
+    monkeypatch.setattr(executor, "MP_START_METHOD", "fork")  # the workers inherit the injected fake stages
     serial = run_pipeline(_cfg(base_cfg, tmp_path / "serial"))
     cfg = _cfg(base_cfg, tmp_path / "parallel")
     cfg["jobs"] = 2

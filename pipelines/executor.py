@@ -1,0 +1,95 @@
+"""Running a plan's stages on worker processes (``jobs > 1``): each stage as soon as its inputs
+are done, on a pool of fresh interpreters, the highest-priority ready stage first; a stage's
+failure crosses the process boundary with the stage's name and reason."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from pipelines.graph import Plan
+
+# the start method of the stage workers: a fresh interpreter each (forking a process whose torch
+# already started OpenMP threads can deadlock); tests that inject fake stages use "fork"
+MP_START_METHOD = "spawn"
+# which ready stage a free worker takes first: the long trainings that others wait for, the
+# highest expert (the slowest pretraining) first, the evaluations when nothing else is ready
+_PRIORITY = {"scene": 0, "pretrain": 1, "finetune": 2, "baseline": 2, "equal_time": 2, "restart": 3, "evaluate": 4, "report": 5}
+
+
+class _WorkerStageError(RuntimeError):
+    """A stage's failure as it crosses the process boundary (StageFailed does not pickle)."""
+
+    def __init__(self, stage: str, text: str) -> None:
+        super().__init__(text)
+        self.stage, self.text = stage, text
+
+    def __reduce__(self):
+        return (_WorkerStageError, (self.stage, self.text))
+
+
+def _warm_worker() -> None:
+    """Import what every stage needs before the first stage starts its CPU clock, so no stage's
+    CPU seconds hold a worker's start-up (the equal-time control compares CPU seconds)."""
+    import torch  # noqa: F401
+
+    import moenerf.evaluate  # noqa: F401
+    import moenerf.moe  # noqa: F401
+    import moenerf.train  # noqa: F401
+    import pipelines.stages  # noqa: F401
+    import pipelines.tracking  # noqa: F401
+
+
+def _stage_in_worker(spec: dict[str, Any], inputs: dict[str, dict[str, Any]], workdir: str, tracking, cache: bool) -> dict[str, Any]:
+    from pipelines.stages import StageFailed, run_stage
+
+    try:
+        return run_stage(spec, inputs, workdir, tracking, cache=cache)
+    except StageFailed as exc:
+        cause = exc.__cause__ or exc
+        raise _WorkerStageError(exc.stage, f"{type(cause).__name__}: {str(cause).splitlines()[0] if str(cause) else ''}") from None
+
+
+def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path, tracking, cache: bool, jobs: int, threads: int,
+                  on_done) -> None:
+    """Run the plan's stages on ``jobs`` worker processes, each stage as soon as its inputs are
+    done.  Each stage gets ``threads`` torch threads (0: the cores this process may use, divided
+    among the workers), the same for every stage, so the stages' CPU seconds stay comparable."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from pipelines.stages import StageFailed
+
+    per_stage = threads or max(1, len(os.sched_getaffinity(0)) // jobs)
+    pending = list(plan.stages)
+    order = {s.name: i for i, s in enumerate(plan.stages)}
+    running: dict[Any, tuple[Any, float]] = {}
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context(MP_START_METHOD),
+                                initializer=_warm_worker if MP_START_METHOD != "fork" else None) as pool:
+        try:
+            while pending or running:
+                ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),
+                               key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind == "pretrain" else order[s.name]))
+                for spec in ready[: jobs - len(running)]:
+                    pending.remove(spec)
+                    d = spec.to_dict()
+                    d["runtime"] = {**d.get("runtime", {}), "threads": per_stage}
+                    fut = pool.submit(_stage_in_worker, d, {n: outputs[n] for n in spec.deps}, str(workdir), tracking, cache)
+                    running[fut] = (spec, time.perf_counter())
+                if not running:
+                    raise RuntimeError(f"stages {[s.name for s in pending]} wait for inputs that no stage produces")
+                done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    spec, t0 = running.pop(fut)
+                    try:
+                        out = fut.result()
+                    except _WorkerStageError as exc:
+                        raise StageFailed(exc.stage, RuntimeError(exc.text)) from None
+                    outputs[spec.name] = out
+                    on_done(spec.name, out, time.perf_counter() - t0)
+        except BaseException:
+            for fut in running:
+                fut.cancel()
+            raise
