@@ -16,6 +16,7 @@ defaults:
   - tracking: local
   - _self_
   - experiment: null
+  - override hydra/help: moenerf
 
 # relative paths are taken from the directory the command runs in
 workdir: outputs
