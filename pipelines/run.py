@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pipelines.config import ConfigValidationError, flatten, validate
+from pipelines.config import ConfigValidationError, validate
 from pipelines.graph import Plan, build_plan
 
 SWEEP_RUN_ENV = "MOENERF_SWEEP_RUN_ID"
@@ -31,7 +31,7 @@ SUMMARY_NAME = "pipeline_summary.json"
 
 def start_pipeline_run(cfg: dict[str, Any], plan: Plan, tracking: dict[str, Any] | None, *, parent_run_id: str | None = None,
                        run_name: str | None = None, extra_artifacts: list[str | Path] = ()) -> str | None:
-    """Open the pipeline's MLflow run (params: the flattened config; artifacts: plan, config and
+    """Open the pipeline's MLflow run (params: :func:`pipelines.parent_run.parent_params`; artifacts: plan, config and
     ``extra_artifacts``) and return its id -- the ``parent_run_id`` of every stage.  None when
     tracking is off.  A distributed runner (the service) calls this, runs the stages wherever it
     likes, then :func:`finish_pipeline_run`."""
@@ -46,7 +46,11 @@ def start_pipeline_run(cfg: dict[str, Any], plan: Plan, tracking: dict[str, Any]
         "moenerf.lambda_aux": plan.meta["lambda_aux"], "moenerf.top_k": ",".join(map(str, plan.meta["top_k"])),
         "moenerf.code_version": plan.meta["code_version"], "moenerf.workdir": str(cfg.get("workdir"))})
     try:
-        tracker.log_params(run_id, flatten(cfg))
+        from pipelines.links import EXPERIMENT_KIND, EXPERIMENT_KIND_TAG
+        from pipelines.parent_run import parent_params
+
+        tracker.log_params(run_id, parent_params(cfg))  # the full config: config.json below
+        tracker.client.set_experiment_tag(tracker.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
         tracker.log_dict(run_id, plan.to_dict(), "plan.json")
         tracker.log_dict(run_id, cfg, "config.json")
         for path in extra_artifacts:
@@ -87,11 +91,10 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
         tracker.end_run(run_id, status, reason)
         return
     try:
+        from pipelines.parent_run import finish_parent
+
         report = outputs.get("report") or {}
-        for m in report.get("models", []):
-            tracker.log_metrics(run_id, {f"{key}/{m['label']}": m[key] for key in
-                                         ("psnr", "ssim", "lpips", "gflops_per_image", "nonzero_parameters", "train_seconds",
-                                          "total_train_seconds") if m.get(key) is not None})
+        finish_parent(tracker, run_id, report.get("models", []), outputs)  # headline metrics, description
         for path in (report.get("files") or {}).values():
             tracker.log_artifact(run_id, Path(workdir) / path, "report")
         if seconds is not None:
@@ -142,6 +145,12 @@ def run_pipeline(cfg: dict[str, Any], workdir: str | Path | None = None, *, pare
     t0 = time.perf_counter()
     run_id = start_pipeline_run(cfg, plan, tracking, parent_run_id=parent, run_name=name, extra_artifacts=extra_artifacts)
     stage_tracking = {**tracking, "parent_run_id": run_id} if tracking else None
+    if run_id:
+        from pipelines.links import start_lines
+        from pipelines.tracking import Tracker
+
+        for line in start_lines(tracking, Tracker(tracking).experiment_id, run_id):
+            say(line)
     outputs: dict[str, dict[str, Any]] = {}
     try:
         for spec in plan.stages:
@@ -177,6 +186,7 @@ def _hydra_main():
         from omegaconf import OmegaConf
 
         from pipelines.report import summary_text
+        from pipelines.links import final_compare_url
         from pipelines.tracking import local_ui_hint
 
         hc = HydraConfig.get()
@@ -199,6 +209,7 @@ def _hydra_main():
         print(f"report: {summary['report_files'].get('report')}")
         if summary["run_id"]:
             print(f"MLflow run {summary['run_id']} in {summary['tracking']['uri']}   (open: {local_ui_hint(summary['tracking'])})")
+            print(f"compare the evaluations: {final_compare_url(summary)}")
         best = [m["psnr"] for m in summary["models"] if m["role"] == "moe" and m["psnr"] is not None]
         return max(best) if best else None
 

@@ -1,0 +1,117 @@
+"""The links a pipeline prints name the runs they claim to, as a real MLflow UI server answers."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.parse
+import urllib.request
+
+import pytest
+from pipeline_support import fake_stages, mlflow_template, sqlite_tracking  # noqa: F401  (fixtures)
+
+from pipelines.config import compose_config
+from pipelines.links import compare_url, evaluations_url, experiment_url, run_url, start_lines
+from pipelines.run import run_pipeline
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _get(base: str, path: str, **params) -> dict:
+    with urllib.request.urlopen(f"{base}{path}?{urllib.parse.urlencode(params)}", timeout=30) as r:
+        return json.load(r)
+
+
+def _post(base: str, path: str, body: dict) -> dict:
+    req = urllib.request.Request(f"{base}{path}", data=json.dumps(body).encode(), headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=30) as r:
+        return json.load(r)
+
+
+def _fragment_query(url: str) -> tuple[str, dict[str, str]]:
+    """A hash-router URL's route and query: http://h/#/route?q -> ('/route', {q})."""
+    frag = urllib.parse.urlsplit(url).fragment
+    route, _, query = frag.partition("?")
+    return route, dict(urllib.parse.parse_qsl(query))
+
+
+def test_url_formats():
+    assert run_url("http://h:1", "7", "abc") == "http://h:1/#/experiments/7/runs/abc"
+    route, q = _fragment_query(experiment_url("http://h:1", "7"))
+    assert route == "/experiments/7" and q == {"workflowType": "machine_learning"}
+    route, q = _fragment_query(compare_url("http://h:1", "7", ["a", "b"]))
+    assert route == "/compare-runs" and json.loads(q["runs"]) == ["a", "b"] and json.loads(q["experiments"]) == ["7"]
+    route, q = _fragment_query(evaluations_url("http://h:1", "7", "p1"))
+    assert q["isComparingRuns"] == "true" and "'p1'" in q["searchFilter"]
+    assert start_lines(None, "7", "p1") == []
+
+
+@pytest.mark.slow
+def test_printed_links_resolve_through_the_mlflow_ui(tmp_path, fake_stages, mlflow_template):  # noqa: F811
+    tracking = sqlite_tracking(mlflow_template, tmp_path)
+    cfg = copy.deepcopy(compose_config(["experiment=tiny", "tracking=off", "moe.top_k=[1,2]"]))
+    cfg["workdir"], cfg["tracking"] = str(tmp_path), tracking
+    cfg["expert"]["capacity_factors"] = [1.0, 2.0]
+    said: list[str] = []
+    out = run_pipeline(cfg, echo=said.append)
+    lines = {ln.split(":", 1)[0]: ln.split(":", 1)[1].strip() for ln in said if re.match(r"^(MLflow UI|experiment|this run|evaluations):", ln)}
+    assert set(lines) == {"MLflow UI", "experiment", "this run", "evaluations"}, said
+    assert lines["MLflow UI"] == f"mlflow ui --backend-store-uri {tracking['uri']}"
+
+    port = _free_port()
+    server = subprocess.Popen([sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", tracking["uri"],
+                               "--host", "127.0.0.1", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)  # its own group: uvicorn workers end with it
+    base = f"http://127.0.0.1:{port}"
+    try:
+        end = time.monotonic() + 90
+        while True:
+            try:
+                urllib.request.urlopen(f"{base}/health", timeout=2)
+                break
+            except OSError:
+                assert time.monotonic() < end and server.poll() is None, "mlflow ui did not come up"
+                time.sleep(0.5)
+        # the experiment link names the experiment, which opens in machine-learning mode
+        route, q = _fragment_query(lines["experiment"])
+        exp_id = route.split("/")[2]
+        exp = _get(base, "/api/2.0/mlflow/experiments/get", experiment_id=exp_id)["experiment"]
+        assert exp["name"] == "test" and q["workflowType"] == "machine_learning"
+        assert {"key": "mlflow.experimentKind", "value": "custom_model_development"} in exp["tags"]
+        # the run link names this pipeline's parent run, in that experiment
+        route, _ = _fragment_query(lines["this run"])
+        _, _, e, _, run_id = route.split("/")
+        run = _get(base, "/api/2.0/mlflow/runs/get", run_id=run_id)["run"]
+        assert run_id == out["run_id"] and e == exp_id and run["info"]["experiment_id"] == exp_id
+        assert run["info"]["run_name"].startswith("pipeline:")
+        tags = {t["key"]: t["value"] for t in run["data"]["tags"]}
+        assert "| Metric |" in tags["mlflow.note.content"]
+        # the evaluations link's filter selects exactly the evaluate stages of this run
+        _, q = _fragment_query(lines["evaluations"])
+        found = _post(base, "/api/2.0/mlflow/runs/search", {"experiment_ids": [exp_id], "filter": q["searchFilter"]})["runs"]
+        evaluate = {n: s["run_id"] for n, s in out["stages"].items() if n.startswith("evaluate/")}
+        assert {r["info"]["run_id"] for r in found} == set(evaluate.values()) and evaluate
+        # the compare link of the finished run names the same evaluate runs
+        _, q = _fragment_query(tags["moenerf.compare_url"])
+        for rid in json.loads(q["runs"]):
+            got = _get(base, "/api/2.0/mlflow/runs/get", run_id=rid)["run"]
+            assert got["info"]["run_name"].startswith("evaluate/")
+        assert sorted(json.loads(q["runs"])) == sorted(evaluate.values()) and json.loads(q["experiments"]) == [exp_id]
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait(timeout=30)
