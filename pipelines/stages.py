@@ -415,6 +415,10 @@ def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
     ctx.log_artifact(ctx.stage_dir / "results.json")
     if (ctx.stage_dir / "renders").is_dir():
         ctx.log_artifact(ctx.stage_dir / "renders", "renders")
+        if ctx.tracking and ctx.run_id:  # triptychs and gate legends in MLflow's image grid
+            from pipelines.images import log_evaluation_images
+
+            log_evaluation_images(Tracker(ctx.tracking).client, ctx.run_id, scene.split(eval_cfg.split), ctx.stage_dir / "renders", field)
     return {"files": {"results": ctx.stage_dir / "results.json", "renders": ctx.stage_dir / "renders"},
             "model": cfg["model"], "metrics": summary}
 
