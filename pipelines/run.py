@@ -123,12 +123,16 @@ def pipeline_summary(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: st
 
 
 def run_pipeline(cfg: dict[str, Any], workdir: str | Path | None = None, *, parent_run_id: str | None = None,
-                 run_name: str | None = None, extra_artifacts: list[str | Path] = (), echo=None) -> dict[str, Any]:
+                 run_name: str | None = None, extra_artifacts: list[str | Path] = (), echo=None,
+                 report_progress: bool | None = None) -> dict[str, Any]:
     """Run every stage of ``cfg``'s plan in-process, in dependency order, reusing cached stages.
 
     ``parent_run_id``: the MLflow run to nest this pipeline's run under (default: the sweep run
     named by ``$MOENERF_SWEEP_RUN_ID``, if any).  Returns :func:`pipeline_summary` (JSON):
-    the plan, each stage's outcome, the report's model records and files, run ids."""
+    the plan, each stage's outcome, the report's model records and files, run ids.  Progress
+    (:mod:`pipelines.progress`, on stderr) is reported when ``report_progress`` (default: with an
+    ``echo``, i.e. from the CLI)."""
+    from pipelines import progress
     from pipelines.stages import run_stage, seed_everything
     from pipelines.tracking import resolve_tracking
 
@@ -152,10 +156,13 @@ def run_pipeline(cfg: dict[str, Any], workdir: str | Path | None = None, *, pare
         for line in start_lines(tracking, Tracker(tracking).experiment_id, run_id):
             say(line)
     outputs: dict[str, dict[str, Any]] = {}
+    reporter = progress.default_reporter(echo is not None if report_progress is None else report_progress,
+                                         bool(cfg.get("progress")))
     try:
-        for spec in plan.stages:
+        for index, spec in enumerate(plan.stages, 1):
             t_stage = time.perf_counter()
-            out = run_stage(spec, {d: outputs[d] for d in spec.deps}, workdir, stage_tracking, cache=bool(cfg.get("cache", True)))
+            with progress.stage(reporter, index, len(plan.stages), spec):
+                out = run_stage(spec, {d: outputs[d] for d in spec.deps}, workdir, stage_tracking, cache=bool(cfg.get("cache", True)))
             outputs[spec.name] = out
             say(f"[{spec.name}] {'reused from cache' if out.get('cached') else f'ran in {time.perf_counter() - t_stage:.1f} s'}")
             record_stage(tracking, run_id, spec.name, out)

@@ -160,7 +160,9 @@ def _execute(spec: StageSpec, inputs: dict[str, dict[str, Any]], store: StageCac
         if tracker is not None:
             tracker.log_metrics(run_id, values)
 
-    ctx = StageContext(spec, inputs, stage_dir, store.workdir, metrics, log_artifact, log_summary, tracking, run_id)
+    from pipelines.progress import tee  # the pipeline's live progress, when one reports
+
+    ctx = StageContext(spec, inputs, stage_dir, store.workdir, tee(metrics), log_artifact, log_summary, tracking, run_id)
     t0, cpu0 = time.perf_counter(), time.process_time()
     try:
         if tracker is not None:

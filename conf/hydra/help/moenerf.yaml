@@ -40,7 +40,9 @@ template: |
     seed=0                     the run's seed; -m seed=0,1,2 runs one job per seed
     train.pretrain.steps / train.finetune.steps   iterations per stage
     tracking=local|server|off  where MLflow runs go (local: <workdir>/mlflow.db)
-    progress=...               live training progress (see pipelines/README.md)
+    progress=true              also the trainer's own tqdm bar (stage progress is always shown:
+                               a live line on a terminal, else a line every 30 s,
+                               MOENERF_PROGRESS_EVERY=seconds)
 
   == Examples ==
     python -m pipelines.run experiment=quick
