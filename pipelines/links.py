@@ -9,6 +9,9 @@ package: ``getExperimentPageRoute``, ``getRunPageRoute``, ``getCompareRunPageRou
 - run: ``#/experiments/<id>/runs/<run id>``;
 - compare: ``#/compare-runs?runs=[ids as JSON]&experiments=[ids as JSON]``.
 
+The UI reads ``workflowType`` from the query of any route (it then shows a run's description and
+the "Model training" sidebar instead of the GenAI one), so every link carries it.
+
 The experiment is also tagged ``mlflow.experimentKind=custom_model_development`` (what the UI's
 "experiment type" setting writes), so it opens in that mode without the query parameter too.
 """
@@ -52,12 +55,12 @@ def experiment_url(base: str, experiment_id: str, **params: str) -> str:
 
 
 def run_url(base: str, experiment_id: str, run_id: str) -> str:
-    return f"{base}/#/experiments/{experiment_id}/runs/{run_id}"
+    return f"{base}/#/experiments/{experiment_id}/runs/{run_id}?{_query({'workflowType': ML_MODE})}"
 
 
 def compare_url(base: str, experiment_id: str, run_ids: list[str]) -> str:
     ids = json.dumps(list(run_ids), separators=(",", ":"))
-    return f"{base}/#/compare-runs?{_query({'runs': ids, 'experiments': json.dumps([experiment_id])})}"
+    return f"{base}/#/compare-runs?{_query({'runs': ids, 'experiments': json.dumps([experiment_id]), 'workflowType': ML_MODE})}"
 
 
 def evaluate_filter(parent_run_id: str) -> str:

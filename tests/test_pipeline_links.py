@@ -47,11 +47,12 @@ def _fragment_query(url: str) -> tuple[str, dict[str, str]]:
 
 
 def test_url_formats():
-    assert run_url("http://h:1", "7", "abc") == "http://h:1/#/experiments/7/runs/abc"
+    assert run_url("http://h:1", "7", "abc") == "http://h:1/#/experiments/7/runs/abc?workflowType=machine_learning"
     route, q = _fragment_query(experiment_url("http://h:1", "7"))
     assert route == "/experiments/7" and q == {"workflowType": "machine_learning"}
     route, q = _fragment_query(compare_url("http://h:1", "7", ["a", "b"]))
     assert route == "/compare-runs" and json.loads(q["runs"]) == ["a", "b"] and json.loads(q["experiments"]) == ["7"]
+    assert q["workflowType"] == "machine_learning"
     route, q = _fragment_query(evaluations_url("http://h:1", "7", "p1"))
     assert q["isComparingRuns"] == "true" and "'p1'" in q["searchFilter"]
     assert start_lines(None, "7", "p1") == []
