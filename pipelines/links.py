@@ -70,7 +70,9 @@ def evaluate_filter(parent_run_id: str) -> str:
 
 def evaluations_url(base: str, experiment_id: str, parent_run_id: str) -> str:
     """Known before any stage ran: the chart view of this pipeline's evaluate runs."""
-    return experiment_url(base, experiment_id, searchFilter=evaluate_filter(parent_run_id), isComparingRuns="true")
+    # the runs tab's own route: /experiments/<id> redirects there and drops searchFilter on the way
+    query = _query({"workflowType": ML_MODE, "searchFilter": evaluate_filter(parent_run_id), "isComparingRuns": "true"})
+    return f"{base}/#/experiments/{experiment_id}/runs?{query}"
 
 
 def start_lines(tracking: dict[str, Any] | None, experiment_id: str | None, run_id: str | None,
