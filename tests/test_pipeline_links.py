@@ -112,7 +112,7 @@ def test_printed_links_resolve_through_the_mlflow_ui(tmp_path, fake_stages, mlfl
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         try:
-            server.wait(timeout=60)
+            server.wait(timeout=10)  # its job consumers may linger; the store is a temp copy
         except subprocess.TimeoutExpired:
             os.killpg(server.pid, signal.SIGKILL)
             server.wait(timeout=30)
