@@ -14,7 +14,7 @@ import json
 import platform
 import statistics
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -22,10 +22,12 @@ import numpy as np
 import torch
 
 import moenerf
+from moenerf.config import EvalConfig  # noqa: F401  (defined in the torch-free moenerf.config; importable from here)
 from moenerf.cost import FLOPS_CONVENTION, FlopMeter
 from moenerf.data.images import write_image
 from moenerf.data.scene import Scene
 from moenerf.fields.base import Field
+from moenerf.guards import NonFiniteError, check_finite_field
 from moenerf.metrics import IMAGE_METRIC_PROTOCOL, PARAMETER_CONVENTION, count_nonzero, load_lpips, lpips_or_none, psnr, ssim
 from moenerf.occupancy import OccupancyGrid
 from moenerf.render import RenderSettings, render_image
@@ -34,25 +36,6 @@ from moenerf.train import render_settings_for
 RESULTS_NAME = "results.json"
 SSIM_MIN_SIZE = 11  # the gaussian window
 LPIPS_MIN_SIZE = 31  # AlexNet's second pooling
-
-
-@dataclass
-class EvalConfig:
-    """split: which split to evaluate; max_images: evaluate only the first N views (0: all);
-    chunk: rays per render call; write_renders: save PNGs; step_ratio / skip_threshold: as in
-    training (the same values give the same sampling); occupancy_resolution: the empty-space grid
-    rebuilt from the field before rendering (0: none); lpips_weights: path of the torchvision
-    AlexNet checkpoint (None: the MOENERF_ALEXNET_WEIGHTS variable or the torch hub cache)."""
-
-    split: str = "test"
-    max_images: int = 0
-    chunk: int = 8192
-    write_renders: bool = True
-    step_ratio: float = 0.5
-    skip_threshold: float = 1e-4
-    occupancy_resolution: int = 64
-    lpips_weights: str | None = None
-    extra_images_views: int = 1
 
 
 def _sha256(array: np.ndarray) -> str:
@@ -88,6 +71,7 @@ def evaluate_field(
     without it one is built from ``field.skip_density``."""
     cfg = cfg or EvalConfig()
     field.eval()
+    check_finite_field(field, "evaluation")  # a NaN field must not score (all its samples would be skipped)
     split = scene.split(cfg.split)
     n_views = split.num_images if cfg.max_images <= 0 else min(cfg.max_images, split.num_images)
     settings = render_settings_for(field, scene, cfg.step_ratio, cfg.skip_threshold)
@@ -119,6 +103,9 @@ def evaluate_field(
             out = render_image(field, o, d, settings, occupancy, cfg.chunk)
         render_seconds += time.perf_counter() - t0
         total_samples += out["num_samples"]
+        if not bool(torch.isfinite(out["rgb"]).all()):
+            bad = int((~torch.isfinite(out["rgb"]).all(dim=-1)).sum())
+            raise NonFiniteError(f"evaluation: view {split.names[i]}: the field renders {bad} non-finite pixels")
         pred = out["rgb"].reshape(H, W, 3).clamp(0, 1).float().cpu().numpy()
         gt = split.images[i].numpy()
         name = Path(split.names[i]).name
@@ -144,7 +131,7 @@ def evaluate_field(
         "evaluated_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "scene": {"name": scene.name, "split": cfg.split, "num_images": n_views, "height": H, "width": W,
                   "background": list(scene.background), "near": scene.near, "far": scene.far,
-                  "aabb": scene.aabb.tolist()},
+                  "aabb": scene.aabb.tolist(), "images": scene.meta.get("images")},
         "field": {"family": field.family, "resolution": field.resolution(), "init_kwargs_keys": sorted(field.init_kwargs())},
         "metrics": {
             "psnr": _stats([r["psnr"] for r in per_image]),
