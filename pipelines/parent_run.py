@@ -57,14 +57,11 @@ def description(report_markdown_table: str, links: list[str]) -> str:
 
 
 def finish_parent(tracker: Any, run_id: str, models: list[dict[str, Any]], outputs: dict[str, dict[str, Any]]) -> None:
-    """On success: per-model PSNR (``psnr/<model>``, one chart), the headline metrics, and the
-    description with the report's table and the compare link of the evaluate runs.  The other
-    per-model metrics (SSIM, LPIPS, GFLOPs, ...) stay on the evaluate runs, where the compare
-    page sets them side by side."""
+    """On success: the headline metrics and the description with the report's table and the
+    compare link of the evaluate runs (the per-model metrics are logged by the caller)."""
     from pipelines.links import compare_url, evaluate_run_ids, ui_base
     from pipelines.report import table_markdown
 
-    tracker.log_metrics(run_id, {f"psnr/{m['label']}": m["psnr"] for m in models if m.get("psnr") is not None})
     tracker.log_metrics(run_id, headline_metrics(models))
     links = []
     base, ids = ui_base(tracker.tracking), evaluate_run_ids(outputs)
