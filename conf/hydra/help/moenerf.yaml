@@ -20,8 +20,8 @@ template: |
                        steps; seconds per pipeline.
     experiment=quick   the README main job (`make main`): a built-in 100x100 scene, M=3 dense
                        experts (48^3 -> 76^3 voxels), 1500 pretrain + 750 finetune steps,
-                       Top-1, Top-2, the ensemble and the extended baseline; README measured
-                       10 min 54 s on an idle 2-core machine.
+                       Top-1, Top-2, the ensemble and the single-expert controls; sized
+                       (its YAML says) to finish in about 15 minutes on 2 CPU cores.
     experiment=paper   the paper's settings (Sec. 4.1): M=5 experts from 128^3, lambda 1e-3,
                        Top-1/Top-2/ensemble, 20k pretrain and 20k finetune steps, full test
                        split; days of compute on 2 CPU cores -- for a machine with a GPU.
@@ -42,7 +42,7 @@ template: |
     tracking=local|server|off  where MLflow runs go (local: <workdir>/mlflow.db)
     progress=true              also the trainer's own tqdm bar (stage progress is always shown:
                                a live line on a terminal, else a line every 30 s,
-                               MOENERF_PROGRESS_EVERY=seconds)
+                               MOENERF_PROGRESS_EVERY=seconds; not with jobs>1)
 
   == Examples ==
     python -m pipelines.run experiment=quick
