@@ -34,6 +34,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from moenerf.metrics.lpips_weights import lpips_weights_fingerprint
 from pipelines.code_version import code_version, report_code_version
 
 SCENE, REPORT = "scene", "report"
@@ -244,21 +245,24 @@ def build_plan(cfg: dict[str, Any]) -> Plan:
                              [top, BASELINE, spec.name]))
 
     eval_cfg = _no_none({k: v for k, v in cfg["eval"].items() if k != "experts"})
+    # which LPIPS weights a score would use (or none): an evaluation recorded with lpips null
+    # runs again once weights are installed, and other weights give another key
+    lpips_key = lpips_weights_fingerprint(eval_cfg.get("lpips_weights"))
     models: list[dict[str, Any]] = []
     if cfg["eval"].get("experts", True):
         for i, name in enumerate(experts):
             budget = {"pretrain_steps": pre_steps, "total_steps": pre_steps, "capacity_factor": float(expert["capacity_factors"][i])}
-            ev = add(f"evaluate/expert{i}", "evaluate", {"model": f"expert{i}", "eval": eval_cfg, "load": load, "budget": budget},
-                     [SCENE, name])
+            ev = add(f"evaluate/expert{i}", "evaluate", {"model": f"expert{i}", "eval": eval_cfg, "load": load, "budget": budget,
+                                                            "lpips": lpips_key}, [SCENE, name])
             models.append({"label": f"expert{i}", "role": "expert", "evaluate": ev.name, "train": [name]})
     for label, train_stage, budget, train_stages in control_rows:
-        ev = add(f"evaluate/{label}", "evaluate", {"model": label, "eval": eval_cfg, "load": load, "budget": budget},
-                 [SCENE, train_stage])
+        ev = add(f"evaluate/{label}", "evaluate", {"model": label, "eval": eval_cfg, "load": load, "budget": budget,
+                                                   "lpips": lpips_key}, [SCENE, train_stage])
         models.append({"label": label, "role": "baseline" if label == "baseline" else "control", "evaluate": ev.name,
                        "train": train_stages})
     for label, train_stage, budget in trained:
-        ev = add(f"evaluate/{label}", "evaluate", {"model": label, "eval": eval_cfg, "load": load, "budget": budget},
-                 [SCENE, train_stage])
+        ev = add(f"evaluate/{label}", "evaluate", {"model": label, "eval": eval_cfg, "load": load, "budget": budget,
+                                                               "lpips": lpips_key}, [SCENE, train_stage])
         models.append({"label": label, "role": "ensemble" if label == "ensemble" else "moe", "evaluate": ev.name,
                        "train": [*experts, train_stage]})
 

@@ -19,14 +19,29 @@ Spec keys (``MoEConfig.gate``), all optional:
               than any expert at CPU scale (a fixed 128^3 gate would dwarf 48^3..76^3 experts).
               A gate built on its own defaults to 64 (dense) / 128 (factorized)
 ``channels``  C, features per point (12, as DVGO's feature grid)
-``hidden``, ``layers``  the MLP: ``layers`` hidden layers of width ``hidden`` (paper: 2 x 64;
-              the authors' code: 1 x 64); switch gate: width 256 (Switch-NeRF's code)
+``hidden``, ``layers``  the MLP: ``layers`` hidden layers of width ``hidden``.  Default: one
+              hidden layer (the authors' code; the paper says 2 x 64: ``layers=2 hidden=64``)
+              whose width a mixture chooses so that the gate costs at most ``max_cost_ratio``
+              of its cheapest expert per point (:func:`auto_gate_hidden`; a gate built on its
+              own: 64).  Switch gate: width 256 (Switch-NeRF's code)
+``max_cost_ratio`` 0.15: the gate's FLOPs per point over the cheapest expert's, for the automatic
+              width.  The authors' gate (39 -> 64 -> M in front of 128-wide DVGO decoders) is
+              about 0.13 of an expert; a 2 x 64 gate in front of our 64-wide decoders was 0.75
 ``use_dirs``  append the DVGO view encoding of d (27 dims) to the MLP input
 ``init``      "random": V_G ~ N(0, init_std), MLP biases 0 (see ``_zero_biases``) | "expert": the
               lowest expert's feature grid, resampled (authors; dense experts, matching channels)
 ``init_std``  0.1
 ``pe_freqs``  positional-encoding frequencies of xyz for the linear (4) and switch (12) gates
 ``lr_grid``, ``lr_mlp``  0.1 and 1e-3 (authors' finetune)
+``temperature`` 1.0: the softmax is taken of logits / temperature (> 1 flattens the routing)
+``noise``     0.0: std of Gaussian noise added to the logits while training (noisy top-k gating,
+              Shazeer et al.); never at evaluation
+``straight_through`` "top1" (default) | True | False: the top-k weights the experts see are the
+              renormalised ones (1 for k = 1) in the forward pass, with the gradient of the raw
+              probabilities (a straight-through estimator), so a Top-1 expert's colour and
+              density are not scaled by p < 1 and the gate still learns from the photometric
+              loss.  "top1": for k = 1 only (measured: +1.07 dB for Top-1 over the raw p of
+              Eq. 9, docs/moe.md); False: the paper's raw probabilities for every k
 ``hash_levels`` (6, the paper's L), ``hash_log2_size`` (17), ``hash_features`` (2),
 ``hash_base_resolution`` (16), ``hash_max_resolution`` (None: the largest of ``resolution``)
 """
@@ -51,14 +66,18 @@ GATE_DEFAULTS: dict[str, Any] = {
     "grid": "dense",
     "resolution": None,  # per grid kind, below
     "channels": 12,
-    "hidden": None,  # per gate kind
-    "layers": None,
+    "hidden": None,  # grid gate: sized by the mixture (auto_gate_hidden); switch: 256
+    "layers": None,  # grid gate: 1 (the authors'); the paper's is 2
+    "max_cost_ratio": 0.15,
     "use_dirs": False,
     "init": "random",
     "init_std": 0.1,
     "pe_freqs": None,
     "lr_grid": 0.1,
     "lr_mlp": 1e-3,
+    "temperature": 1.0,
+    "noise": 0.0,
+    "straight_through": "top1",
     "hash_levels": 6,
     "hash_log2_size": 17,
     "hash_features": 2,
@@ -72,6 +91,26 @@ GATE_RESOLUTION_RATIO = 0.8  # the paper's gate / lowest expert: 128 / 160 per a
 def auto_gate_resolution(lowest_voxel_grid: list[int]) -> list[int]:
     """V_G's voxels per axis for a mixture whose lowest expert has ``lowest_voxel_grid``."""
     return [max(2, int(round(GATE_RESOLUTION_RATIO * int(n)))) for n in lowest_voxel_grid]
+
+
+STANDALONE_HIDDEN = 64  # a grid gate's width when no mixture sized it
+_WIDTH_QUANTUM = 8
+
+
+def auto_gate_hidden(spec: dict[str, Any], num_experts: int, cheapest_expert_flops: float) -> int:
+    """The widest hidden layer (a multiple of 8, between 8 and 64) for which a grid gate of this
+    spec costs at most ``spec["max_cost_ratio"]`` x ``cheapest_expert_flops`` per point; 8 when
+    even that does not fit (tiny experts)."""
+    full = gate_spec({**spec, "hidden": None})
+    _, channels, lookup = _build_grid_encoding({**full, "init_std": 0.0})  # a throwaway V_G: its exact cost
+    inputs = channels + (positional_encoding_dim(3, VIEW_FREQS) if full["use_dirs"] else 0)
+    budget = float(full["max_cost_ratio"]) * float(cheapest_expert_flops)
+    best = _WIDTH_QUANTUM
+    for width in range(_WIDTH_QUANTUM, STANDALONE_HIDDEN + 1, _WIDTH_QUANTUM):
+        widths = [inputs] + [width] * int(full["layers"]) + [int(num_experts)]
+        if lookup + cost.mlp_flops(widths) <= budget:
+            best = width
+    return best
 
 
 def gate_spec(spec: dict[str, Any] | None) -> dict[str, Any]:
@@ -89,14 +128,24 @@ def gate_spec(spec: dict[str, Any] | None) -> dict[str, Any]:
         raise ValueError(f"unknown gate init {out['init']!r}; expected 'random' or 'expert'")
     if out["resolution"] is None:
         out["resolution"] = _RESOLUTION_DEFAULTS[out["grid"]]
-    if out["hidden"] is None:
-        out["hidden"] = 256 if out["kind"] == "switch" else 64
+    if out["hidden"] is None and out["kind"] != "grid":
+        out["hidden"] = 256 if out["kind"] == "switch" else STANDALONE_HIDDEN
     if out["layers"] is None:
-        out["layers"] = 2
+        out["layers"] = 1
+    if not float(out["max_cost_ratio"]) > 0:
+        raise ValueError(f"gate max_cost_ratio must be > 0, got {out['max_cost_ratio']}")
+    out["max_cost_ratio"] = float(out["max_cost_ratio"])
+    if not float(out["temperature"]) > 0:
+        raise ValueError(f"gate temperature must be > 0, got {out['temperature']}")
+    if not float(out["noise"]) >= 0:
+        raise ValueError(f"gate noise must be >= 0, got {out['noise']}")
+    out["temperature"], out["noise"] = float(out["temperature"]), float(out["noise"])
+    if out["straight_through"] not in (True, False, "top1"):
+        raise ValueError(f"gate straight_through must be true, false or 'top1', got {out['straight_through']!r}")
     if out["pe_freqs"] is None:
         out["pe_freqs"] = 12 if out["kind"] == "switch" else 4
     for key in ("channels", "hidden", "layers"):
-        if int(out[key]) < 1:
+        if out[key] is not None and int(out[key]) < 1:
             raise ValueError(f"gate {key} must be >= 1, got {out[key]}")
     res = out["resolution"]
     res = [int(res)] * 3 if isinstance(res, (int, float)) else [int(r) for r in res]
@@ -115,12 +164,13 @@ class Gate(nn.Module):
 
     cost_name = "gate"
 
-    def __init__(self, num_experts: int, use_dirs: bool) -> None:
+    def __init__(self, num_experts: int, use_dirs: bool, temperature: float = 1.0, noise: float = 0.0) -> None:
         super().__init__()
         if num_experts < 1:
             raise ValueError(f"a gate needs at least one expert, got {num_experts}")
         self.num_experts = int(num_experts)
         self.use_dirs = bool(use_dirs)
+        self.temperature, self.noise = float(temperature), float(noise)
 
     def _dir_features(self, d: Tensor | None, like: Tensor) -> list[Tensor]:
         if not self.use_dirs:
@@ -140,7 +190,12 @@ class Gate(nn.Module):
         cost.record(self.cost_name, xn.shape[0], self.flops_per_point())
         if xn.shape[0] == 0:
             return xn.new_zeros(0, self.num_experts, dtype=torch.promote_types(xn.dtype, torch.float32))
-        return _probabilities(self.logits(xn, d))
+        logits = self.logits(xn, d)
+        if self.temperature != 1.0:
+            logits = logits / self.temperature
+        if self.noise > 0 and self.training and torch.is_grad_enabled():
+            logits = logits + self.noise * torch.randn_like(logits)
+        return _probabilities(logits)
 
     def flops_per_point(self) -> float:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -167,11 +222,12 @@ class GridGate(Gate):
     """V_G (dense, factorized or hash, the experts' family) + a shallow ReLU MLP (the paper's gate)."""
 
     def __init__(self, num_experts: int, spec: dict[str, Any]) -> None:
-        super().__init__(num_experts, spec["use_dirs"])
+        super().__init__(num_experts, spec["use_dirs"], spec["temperature"], spec["noise"])
         self.grid_kind = spec["grid"]
         self.resolution_ = list(spec["resolution"])
         self.encoding, channels, self._grid_flops = _build_grid_encoding(spec)
-        widths = [channels + self._dir_dim()] + [int(spec["hidden"])] * int(spec["layers"]) + [self.num_experts]
+        hidden = int(spec["hidden"]) if spec["hidden"] is not None else STANDALONE_HIDDEN
+        widths = [channels + self._dir_dim()] + [hidden] * int(spec["layers"]) + [self.num_experts]
         self.mlp = MLP(widths)
         _zero_biases(self.mlp)
 
@@ -310,7 +366,7 @@ class LinearGate(Gate):
     """logits = W [gamma(xn) (, gamma(d))] + b: the "linear gating" of Table 2."""
 
     def __init__(self, num_experts: int, spec: dict[str, Any]) -> None:
-        super().__init__(num_experts, spec["use_dirs"])
+        super().__init__(num_experts, spec["use_dirs"], spec["temperature"], spec["noise"])
         self.pe_freqs = int(spec["pe_freqs"])
         self.linear = nn.Linear(positional_encoding_dim(3, self.pe_freqs) + self._dir_dim(), self.num_experts)
         with torch.no_grad():
@@ -332,7 +388,7 @@ class SwitchGate(Gate):
     Linear(W)] -> LayerNorm -> Linear(M, no bias).  Width ``hidden`` (256 by default)."""
 
     def __init__(self, num_experts: int, spec: dict[str, Any]) -> None:
-        super().__init__(num_experts, spec["use_dirs"])
+        super().__init__(num_experts, spec["use_dirs"], spec["temperature"], spec["noise"])
         self.pe_freqs, width = int(spec["pe_freqs"]), int(spec["hidden"])
         in_dim = positional_encoding_dim(3, self.pe_freqs) + self._dir_dim()
         self.net = nn.Sequential(
