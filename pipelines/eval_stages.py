@@ -12,6 +12,7 @@ from typing import Any
 
 from pipelines.results import summarize_results
 from pipelines.stages import COMPARISON_PROTOCOL, StageContext, _prepare, _scene, _write_json, register_stage
+from pipelines.tracking import Tracker
 
 
 def validation_metrics(field, scene, eval_cfg: dict[str, Any], occupancy=None) -> dict[str, Any] | None:
@@ -76,6 +77,10 @@ def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
     ctx.log_artifact(ctx.stage_dir / "results.json")
     if (ctx.stage_dir / "renders").is_dir():
         ctx.log_artifact(ctx.stage_dir / "renders", "renders")
+        if ctx.tracking and ctx.run_id:  # triptychs and gate legends in MLflow's image grid
+            from pipelines.images import log_evaluation_images
+
+            log_evaluation_images(Tracker(ctx.tracking).client, ctx.run_id, scene.split(eval_cfg.split), ctx.stage_dir / "renders", field)
     return {"files": {"results": ctx.stage_dir / "results.json", "renders": ctx.stage_dir / "renders"},
             "model": cfg["model"], "metrics": summary}
 

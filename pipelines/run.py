@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pipelines.config import ConfigValidationError, flatten, validate
+from pipelines.config import ConfigValidationError, validate
 from pipelines.executor import _run_parallel
 from pipelines.graph import Plan, build_plan
 
@@ -32,7 +32,7 @@ SUMMARY_NAME = "pipeline_summary.json"
 
 def start_pipeline_run(cfg: dict[str, Any], plan: Plan, tracking: dict[str, Any] | None, *, parent_run_id: str | None = None,
                        run_name: str | None = None, extra_artifacts: list[str | Path] = ()) -> str | None:
-    """Open the pipeline's MLflow run (params: the flattened config; artifacts: plan, config and
+    """Open the pipeline's MLflow run (params: :func:`pipelines.parent_run.parent_params`; artifacts: plan, config and
     ``extra_artifacts``) and return its id -- the ``parent_run_id`` of every stage.  None when
     tracking is off.  A distributed runner (the service) calls this, runs the stages wherever it
     likes, then :func:`finish_pipeline_run`."""
@@ -47,7 +47,11 @@ def start_pipeline_run(cfg: dict[str, Any], plan: Plan, tracking: dict[str, Any]
         "moenerf.lambda_aux": plan.meta["lambda_aux"], "moenerf.top_k": ",".join(map(str, plan.meta["top_k"])),
         "moenerf.code_version": plan.meta["code_version"], "moenerf.workdir": str(cfg.get("workdir"))})
     try:
-        tracker.log_params(run_id, flatten(cfg))
+        from pipelines.links import EXPERIMENT_KIND, EXPERIMENT_KIND_TAG
+        from pipelines.parent_run import parent_params
+
+        tracker.log_params(run_id, parent_params(cfg))  # the full config: config.json below
+        tracker.client.set_experiment_tag(tracker.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
         tracker.log_dict(run_id, plan.to_dict(), "plan.json")
         tracker.log_dict(run_id, cfg, "config.json")
         for path in extra_artifacts:
@@ -88,6 +92,8 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
         tracker.end_run(run_id, status, reason)
         return
     try:
+        from pipelines.parent_run import finish_parent
+
         report = outputs.get("report") or {}
         for m in report.get("models", []):
             tracker.log_metrics(run_id, {f"{key}/{m['label']}": m[key] for key in
@@ -101,6 +107,7 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
             if d.get("mean") is not None:
                 tracker.log_metrics(run_id, {f"gain_vs_best_control/{row['label']}": d["mean"],
                                              f"gain_significant/{row['label']}": float(bool(d.get("significant")))})
+        finish_parent(tracker, run_id, report.get("models", []), outputs)  # headline metrics, description
         for path in (report.get("files") or {}).values():
             tracker.log_artifact(run_id, Path(workdir) / path, "report")
         if seconds is not None:
@@ -182,12 +189,16 @@ def pipeline_summary(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: st
 
 
 def run_pipeline(cfg: dict[str, Any], workdir: str | Path | None = None, *, parent_run_id: str | None = None,
-                 run_name: str | None = None, extra_artifacts: list[str | Path] = (), echo=None) -> dict[str, Any]:
+                 run_name: str | None = None, extra_artifacts: list[str | Path] = (), echo=None,
+                 report_progress: bool | None = None) -> dict[str, Any]:
     """Run every stage of ``cfg``'s plan in-process, in dependency order, reusing cached stages.
 
     ``parent_run_id``: the MLflow run to nest this pipeline's run under (default: the sweep run
     named by ``$MOENERF_SWEEP_RUN_ID``, if any).  Returns :func:`pipeline_summary` (JSON):
-    the plan, each stage's outcome, the report's model records and files, run ids."""
+    the plan, each stage's outcome, the report's model records and files, run ids.  Progress
+    (:mod:`pipelines.progress`, on stderr) is reported when ``report_progress`` (default: with an
+    ``echo``, i.e. from the CLI)."""
+    from pipelines import progress
     from pipelines.stages import run_stage, seed_everything
     from pipelines.tracking import resolve_tracking
 
@@ -204,16 +215,26 @@ def run_pipeline(cfg: dict[str, Any], workdir: str | Path | None = None, *, pare
     t0 = time.perf_counter()
     run_id = start_pipeline_run(cfg, plan, tracking, parent_run_id=parent, run_name=name, extra_artifacts=extra_artifacts)
     stage_tracking = {**tracking, "parent_run_id": run_id} if tracking else None
+    if run_id:
+        from pipelines.links import start_lines
+        from pipelines.tracking import Tracker
+
+        for line in start_lines(tracking, Tracker(tracking).experiment_id, run_id):
+            say(line)
     outputs: dict[str, dict[str, Any]] = {}
     jobs = int(cfg.get("jobs") or 1)
+    # stage-by-stage progress; parallel stages would fight over one line, so only when sequential
+    reporter = progress.default_reporter(echo is not None if report_progress is None else report_progress,
+                                         bool(cfg.get("progress"))) if jobs <= 1 else None
     try:
         if jobs > 1:
             _run_parallel(plan, outputs, workdir, stage_tracking, bool(cfg.get("cache", True)), jobs, int(cfg.get("threads", 0)),
                           lambda name, out, secs: (say(_stage_line(name, out, secs)), record_stage(tracking, run_id, name, out)))
         else:
-            for spec in plan.stages:
+            for index, spec in enumerate(plan.stages, 1):
                 t_stage = time.perf_counter()
-                out = run_stage(spec, {d: outputs[d] for d in spec.deps}, workdir, stage_tracking, cache=bool(cfg.get("cache", True)))
+                with progress.stage(reporter, index, len(plan.stages), spec):
+                    out = run_stage(spec, {d: outputs[d] for d in spec.deps}, workdir, stage_tracking, cache=bool(cfg.get("cache", True)))
                 outputs[spec.name] = out
                 say(_stage_line(spec.name, out, time.perf_counter() - t_stage))
                 record_stage(tracking, run_id, spec.name, out)
@@ -248,6 +269,7 @@ def _hydra_main():
         from omegaconf import OmegaConf
 
         from pipelines.report import summary_text
+        from pipelines.links import final_compare_url
         from pipelines.tracking import local_ui_hint
 
         hc = HydraConfig.get()
@@ -290,6 +312,7 @@ def _hydra_main():
         print(f"report: {summary['report_files'].get('report')}")
         if summary["run_id"]:
             print(f"MLflow run {summary['run_id']} in {summary['tracking']['uri']}   (open: {local_ui_hint(summary['tracking'])})")
+            print(f"compare the evaluations: {final_compare_url(summary)}")
         return objective(summary["models"])
 
     return main
