@@ -8,8 +8,7 @@ parts (format detection, used by the pipeline's planner) import without torch.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from moenerf.lazy import lazy_getattr
 
 _EXPORTS = {
     "Scene": "moenerf.data.scene",
@@ -28,9 +27,4 @@ _EXPORTS = {
 __all__ = list(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'moenerf.data' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_getattr(__name__, _EXPORTS, globals())

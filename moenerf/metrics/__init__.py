@@ -9,8 +9,7 @@ this package's ``__init__``.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from moenerf.lazy import lazy_getattr
 
 _EXPORTS = {
     "IMAGE_METRIC_PROTOCOL": "moenerf.metrics.image",
@@ -29,9 +28,4 @@ _EXPORTS = {
 __all__ = list(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'moenerf.metrics' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_getattr(__name__, _EXPORTS, globals())
