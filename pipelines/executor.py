@@ -1,6 +1,8 @@
 """Running a plan's stages on worker processes (``jobs > 1``): each stage as soon as its inputs
 are done, on a pool of fresh interpreters, the highest-priority ready stage first; a stage's
-failure crosses the process boundary with the stage's name and reason."""
+failure crosses the process boundary with the stage's name and reason.  With a ``board``
+(:class:`pipelines.progress.Board`) the workers' training steps reach the parent's terminal
+through a queue, read between the waits for finished stages."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from pipelines.graph import Plan
 MP_START_METHOD = "spawn"
 # which ready stage a free worker takes first: the long trainings that others wait for, the
 # highest expert (the slowest pretraining) first, the evaluations when nothing else is ready
+POLL_S = 0.25  # how often the parent shows the workers' progress while it waits for a stage
 _PRIORITY = {"scene": 0, "pretrain": 1, "finetune": 2, "baseline": 2, "equal_time": 2, "restart": 3, "evaluate": 4, "report": 5}
 
 
@@ -30,6 +33,16 @@ class _WorkerStageError(RuntimeError):
         return (_WorkerStageError, (self.stage, self.text))
 
 
+_QUEUE = None  # the worker's end of the progress queue (set by _init_worker)
+
+
+def _init_worker(queue, warm: bool) -> None:
+    global _QUEUE
+    _QUEUE = queue
+    if warm:
+        _warm_worker()
+
+
 def _warm_worker() -> None:
     """Import what every stage needs before the first stage starts its CPU clock, so no stage's
     CPU seconds hold a worker's start-up (the equal-time control compares CPU seconds)."""
@@ -42,21 +55,25 @@ def _warm_worker() -> None:
     import pipelines.tracking  # noqa: F401
 
 
-def _stage_in_worker(spec: dict[str, Any], inputs: dict[str, dict[str, Any]], workdir: str, tracking, cache: bool) -> dict[str, Any]:
+def _stage_in_worker(spec: dict[str, Any], inputs: dict[str, dict[str, Any]], workdir: str, tracking, cache: bool,
+                     index: int = 0, count: int = 0) -> dict[str, Any]:
+    from pipelines import progress
     from pipelines.stages import StageFailed, run_stage
 
     try:
-        return run_stage(spec, inputs, workdir, tracking, cache=cache)
+        with progress.stage(progress.QueueReporter(_QUEUE) if _QUEUE is not None else None, index, count, spec):
+            return run_stage(spec, inputs, workdir, tracking, cache=cache)
     except StageFailed as exc:
         cause = exc.__cause__ or exc
         raise _WorkerStageError(exc.stage, f"{type(cause).__name__}: {str(cause).splitlines()[0] if str(cause) else ''}") from None
 
 
 def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path, tracking, cache: bool, jobs: int, threads: int,
-                  on_done) -> None:
+                  on_done, board=None) -> None:
     """Run the plan's stages on ``jobs`` worker processes, each stage as soon as its inputs are
     done.  Each stage gets ``threads`` torch threads (0: the cores this process may use, divided
-    among the workers), the same for every stage, so the stages' CPU seconds stay comparable."""
+    among the workers), the same for every stage, so the stages' CPU seconds stay comparable.
+    ``board``: where the workers' progress is shown (``on_done`` prints above it)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
@@ -66,8 +83,10 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
     pending = list(plan.stages)
     order = {s.name: i for i, s in enumerate(plan.stages)}
     running: dict[Any, tuple[Any, float]] = {}
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context(MP_START_METHOD),
-                                initializer=_warm_worker if MP_START_METHOD != "fork" else None) as pool:
+    ctx = mp.get_context(MP_START_METHOD)
+    queue = ctx.Queue() if board is not None else None
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                                initargs=(queue, MP_START_METHOD != "fork")) as pool:
         try:
             while pending or running:
                 ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),
@@ -76,11 +95,14 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
                     pending.remove(spec)
                     d = spec.to_dict()
                     d["runtime"] = {**d.get("runtime", {}), "threads": per_stage}
-                    fut = pool.submit(_stage_in_worker, d, {n: outputs[n] for n in spec.deps}, str(workdir), tracking, cache)
+                    fut = pool.submit(_stage_in_worker, d, {n: outputs[n] for n in spec.deps}, str(workdir), tracking, cache,
+                                      order[spec.name] + 1, len(plan.stages))
                     running[fut] = (spec, time.perf_counter())
                 if not running:
                     raise RuntimeError(f"stages {[s.name for s in pending]} wait for inputs that no stage produces")
-                done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                done, _ = cf.wait(running, timeout=POLL_S if board is not None else None, return_when=cf.FIRST_COMPLETED)
+                if board is not None:
+                    board.drain(queue)
                 for fut in done:
                     spec, t0 = running.pop(fut)
                     try:
@@ -88,8 +110,18 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
                     except _WorkerStageError as exc:
                         raise StageFailed(exc.stage, RuntimeError(exc.text)) from None
                     outputs[spec.name] = out
-                    on_done(spec.name, out, time.perf_counter() - t0)
+                    if board is not None:
+                        board.event("end", spec.name)  # its last events may still be queued: drop them
+                        with board.above():
+                            on_done(spec.name, out, time.perf_counter() - t0)
+                    else:
+                        on_done(spec.name, out, time.perf_counter() - t0)
         except BaseException:
             for fut in running:
                 fut.cancel()
             raise
+        finally:
+            if board is not None:
+                board.close()
+    if queue is not None:
+        queue.close()

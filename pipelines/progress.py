@@ -6,14 +6,19 @@ line at most every ``every_s`` seconds with the same fields.  The trainer alread
 :func:`tee` hangs this reporter on that callback, so nothing in the trainer changes.
 
 A process-wide "current stage" (set by :func:`stage`) because ``run_stage`` is also called by the
-service's workers, where nothing is reported: without a current stage :func:`tee` is a no-op.
+service's workers and by the pipeline's own worker processes (``jobs > 1``): without a current
+stage :func:`tee` is a no-op.  With ``jobs > 1`` each worker reports through a
+:class:`QueueReporter` to the parent process, whose :class:`Board` shows one line per running
+stage; the service records the latest figures with a :class:`Recorder` (its job view's step/ETA).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import sys
+import threading
 import time
 from typing import Any, Callable, Iterator, TextIO
 
@@ -36,6 +41,49 @@ def stage_total_steps(config: dict[str, Any]) -> int | None:
     return int(steps) + int(config.get("extra_steps") or 0)
 
 
+class StageClock:
+    """One stage's step rate, measured from its first report: its ETA and its fields."""
+
+    def __init__(self, index: int, count: int, name: str, total: int | None, clock: Callable[[], float]) -> None:
+        self.index, self.count, self.name, self.total, self.clock = index, count, name, total, clock
+        self._first: tuple[float, int] | None = None
+
+    def prefix(self) -> str:
+        return f"[stage {self.index}/{self.count} {self.name}]"
+
+    def fields(self, step: int, record: dict[str, Any]) -> dict[str, Any]:
+        now = self.clock()
+        if self._first is None:
+            self._first = (now, step)
+        t0, s0 = self._first
+        eta = None
+        if self.total and step > s0 and now > t0:
+            eta = max(self.total - step, 0) / ((step - s0) / (now - t0))
+        return {"stage": self.name, "index": self.index, "count": self.count, "step": int(step), "total": self.total,
+                "eta_seconds": eta, "loss": _num(record.get("loss")), "psnr": _num(record.get("psnr"))}
+
+    def line(self, step: int, record: dict[str, Any]) -> str:
+        return format_fields(self.prefix(), self.fields(step, record))
+
+
+def _num(v: Any) -> float | None:
+    try:
+        return None if v is None else float(v)
+    except (TypeError, ValueError):
+        return None
+
+
+def format_fields(prefix: str, f: dict[str, Any]) -> str:
+    parts = [prefix, f"step {f['step']}" + (f"/{f['total']}" if f.get("total") else "")]
+    if f.get("eta_seconds") is not None:
+        parts.append(f"ETA {_duration(f['eta_seconds'])}")
+    if f.get("loss") is not None:
+        parts.append(f"loss {f['loss']:.4g}")
+    if f.get("psnr") is not None:
+        parts.append(f"PSNR {f['psnr']:.2f} dB")
+    return "  ".join(parts)
+
+
 class Reporter:
     def __init__(self, stream: TextIO, live: bool | None = None, every_s: float | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -46,14 +94,15 @@ class Reporter:
         self.index = self.count = 0
         self.name = ""
         self.total: int | None = None
-        self._first: tuple[float, int] | None = None
+        self._stage = StageClock(0, 0, "", None, clock)
         self._last_line = -float("inf")
         self._width = 0
 
     # ---- one stage -----------------------------------------------------------------------------
     def begin(self, index: int, count: int, name: str, total_steps: int | None) -> None:
         self.index, self.count, self.name, self.total = index, count, name, total_steps
-        self._first, self._last_line = None, -float("inf")
+        self._stage = StageClock(index, count, name, total_steps, self.clock)
+        self._last_line = -float("inf")
         self._show(f"{self.prefix()} started")
 
     def end(self) -> None:
@@ -66,19 +115,7 @@ class Reporter:
         return f"[stage {self.index}/{self.count} {self.name}]"
 
     def line(self, step: int, record: dict[str, Any]) -> str:
-        now = self.clock()
-        if self._first is None:
-            self._first = (now, step)
-        parts = [self.prefix(), f"step {step}" + (f"/{self.total}" if self.total else "")]
-        t0, s0 = self._first
-        if self.total and step > s0 and now > t0:
-            rate = (step - s0) / (now - t0)
-            parts.append(f"ETA {_duration(max(self.total - step, 0) / rate)}")
-        if record.get("loss") is not None:
-            parts.append(f"loss {record['loss']:.4g}")
-        if record.get("psnr") is not None:
-            parts.append(f"PSNR {record['psnr']:.2f} dB")
-        return "  ".join(parts)
+        return self._stage.line(step, record)
 
     def on_log(self, step: int, record: dict[str, Any]) -> None:
         text = self.line(step, record)
@@ -98,17 +135,177 @@ class Reporter:
         self.stream.flush()
 
 
-_CURRENT: Reporter | None = None
+class QueueReporter:
+    """A worker process's reporter (``jobs > 1``): sends each event to the parent's :class:`Board`
+    through a multiprocessing queue (never blocks the stage: a full or closed queue drops it)."""
+
+    def __init__(self, queue: Any) -> None:
+        self.queue = queue
+        self.name = ""
+
+    def _put(self, *event: Any) -> None:
+        with contextlib.suppress(Exception):
+            self.queue.put_nowait(event)
+
+    def begin(self, index: int, count: int, name: str, total_steps: int | None) -> None:
+        self.name = name
+        self._put("begin", name, index, count, total_steps)
+
+    def on_log(self, step: int, record: dict[str, Any]) -> None:
+        self._put("log", self.name, int(step), {k: _num(record.get(k)) for k in ("loss", "psnr")})
+
+    def end(self) -> None:
+        self._put("end", self.name)
+
+
+class Recorder:
+    """Keeps the latest figures of the current stage (:meth:`snapshot`: stage, index, count, step,
+    total, eta_seconds, loss, psnr), for a caller that shows them elsewhere (the service's job view);
+    thread-safe, so a heartbeat thread may read while the stage trains."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._stage: StageClock | None = None
+        self._latest: dict[str, Any] | None = None
+        self._changed = False
+
+    def begin(self, index: int, count: int, name: str, total_steps: int | None) -> None:
+        with self._lock:
+            self._stage = StageClock(index, count, name, total_steps, self.clock)
+
+    def on_log(self, step: int, record: dict[str, Any]) -> None:
+        with self._lock:
+            if self._stage is not None:
+                self._latest, self._changed = self._stage.fields(step, record), True
+
+    def end(self) -> None:
+        pass
+
+    def snapshot(self, *, only_new: bool = False) -> dict[str, Any] | None:
+        """The latest figures (None before the first step); ``only_new``: None unless they changed
+        since the last such call."""
+        with self._lock:
+            if only_new and not self._changed:
+                return None
+            self._changed = False
+            return dict(self._latest) if self._latest else None
+
+
+class Board:
+    """The parent process's view of stages running at once (``jobs > 1``): on a terminal one live
+    line per running stage, redrawn in place; otherwise a plain line per stage at most every
+    ``every_s`` seconds.  Fed by :meth:`event` with what the workers' :class:`QueueReporter` sent."""
+
+    def __init__(self, stream: TextIO, live: bool | None = None, every_s: float | None = None,
+                 clock: Callable[[], float] = time.monotonic, width: int | None = None) -> None:
+        self.stream = stream
+        self.live = stream.isatty() if live is None else live
+        self.every_s = float(os.environ.get(EVERY_ENV, DEFAULT_EVERY_S)) if every_s is None else every_s
+        self.clock = clock
+        self.width = width
+        self._stages: dict[str, StageClock] = {}
+        self._text: dict[str, str] = {}
+        self._last_line: dict[str, float] = {}
+        self._drawn = 0  # lines of the live block now on the terminal
+        self._ended: set[str] = set()  # a late event of a finished stage is dropped
+
+    def event(self, kind: str, name: str, *args: Any) -> None:
+        if name in self._ended:
+            return
+        if kind == "begin":
+            index, count, total = args
+            st = self._stages[name] = StageClock(index, count, name, total, self.clock)
+            self._text[name] = f"{st.prefix()} started"
+            self._last_line[name] = -float("inf")
+            self._emit(name)
+        elif kind == "log" and name in self._stages:
+            step, record = args
+            st = self._stages[name]
+            self._text[name] = st.line(step, record)
+            if self.live or self.clock() - self._last_line[name] >= self.every_s or (st.total and step >= st.total):
+                self._emit(name)
+        elif kind == "end":
+            self._ended.add(name)
+            self._stages.pop(name, None)
+            self._text.pop(name, None)
+            self._last_line.pop(name, None)
+            if self.live:
+                self._redraw()
+
+    def drain(self, queue: Any) -> None:
+        """Show every event waiting in ``queue`` (without waiting for more)."""
+        import queue as _queue
+
+        while True:
+            try:
+                event = queue.get_nowait()
+            except (_queue.Empty, OSError, ValueError, EOFError):
+                return
+            self.event(*event)
+
+    @contextlib.contextmanager
+    def above(self) -> Iterator[None]:
+        """Print something (a finished stage's line) above the live block."""
+        if self.live:
+            self._clear()
+        try:
+            yield
+        finally:
+            if self.live:
+                self._redraw()
+
+    def close(self) -> None:
+        if self.live:
+            self._clear()
+        self._stages.clear()
+        self._text.clear()
+
+    def _emit(self, name: str) -> None:
+        self._last_line[name] = self.clock()
+        if self.live:
+            self._redraw()
+        else:
+            self.stream.write(self._text[name] + "\n")
+            self.stream.flush()
+
+    def _clear(self) -> None:
+        if self._drawn:
+            self.stream.write(f"\x1b[{self._drawn}F\x1b[J")  # up to the block's first line, erase to the end
+            self.stream.flush()
+        self._drawn = 0
+
+    def _redraw(self) -> None:
+        width = (self.width or shutil.get_terminal_size((100, 24)).columns) - 1  # never wrap: the cursor counts lines
+        rows = [self._text[n][:width] for n in sorted(self._text, key=lambda n: self._stages[n].index)]
+        out = f"\x1b[{self._drawn}F" if self._drawn else ""
+        out += "".join(f"\x1b[2K{r}\n" for r in rows)
+        if len(rows) < self._drawn:
+            out += "\x1b[J"
+        self.stream.write(out)
+        self.stream.flush()
+        self._drawn = len(rows)
+
+
+_CURRENT: Any = None  # a Reporter, QueueReporter or Recorder while a stage runs
+
+
+def _name_and_config(spec: Any) -> tuple[str, dict[str, Any]]:
+    if isinstance(spec, dict):
+        return spec["name"], spec.get("config") or {}
+    return spec.name, spec.config
 
 
 @contextlib.contextmanager
-def stage(reporter: Reporter | None, index: int, count: int, spec: Any) -> Iterator[None]:
-    """Report ``spec``'s training steps through ``reporter`` while the block runs."""
+def stage(reporter: Any, index: int, count: int, spec: Any) -> Iterator[None]:
+    """Report ``spec``'s (a StageSpec or its dict) training steps through ``reporter`` (anything
+    with ``begin``, ``on_log`` and ``end``) while the block runs."""
     global _CURRENT
     if reporter is None:
         yield
         return
-    reporter.begin(index, count, spec.name, stage_total_steps(spec.config))
+    name, config = _name_and_config(spec)
+    reporter.begin(index, count, name, stage_total_steps(config))
     _CURRENT = reporter
     try:
         yield
@@ -130,11 +327,21 @@ def tee(on_log: Callable[[int, dict[str, Any]], None]) -> Callable[[int, dict[st
     return both
 
 
+def _bar_on_terminal(tqdm_bar: bool) -> bool:
+    return tqdm_bar and sys.stderr.isatty()
+
+
+def default_board(enabled: bool, tqdm_bar: bool) -> Board | None:
+    """stderr's board for stages run in parallel (``jobs > 1``); none when disabled or when the
+    trainer's own bars (``progress=true``) draw on the same terminal."""
+    if not enabled or _bar_on_terminal(tqdm_bar):
+        return None
+    return Board(sys.stderr)
+
+
 def default_reporter(enabled: bool, tqdm_bar: bool) -> Reporter | None:
     """stderr's reporter for the CLI; none when the trainer's own bar (``progress=true``) draws on
     the same terminal (two live lines would overwrite each other)."""
-    if not enabled:
-        return None
-    if tqdm_bar and sys.stderr.isatty():
+    if not enabled or _bar_on_terminal(tqdm_bar):
         return None
     return Reporter(sys.stderr)

@@ -223,13 +223,14 @@ def run_pipeline(cfg: dict[str, Any], workdir: str | Path | None = None, *, pare
             say(line)
     outputs: dict[str, dict[str, Any]] = {}
     jobs = int(cfg.get("jobs") or 1)
-    # stage-by-stage progress; parallel stages would fight over one line, so only when sequential
-    reporter = progress.default_reporter(echo is not None if report_progress is None else report_progress,
-                                         bool(cfg.get("progress"))) if jobs <= 1 else None
+    # stage-by-stage progress on stderr: one line for one stage at a time, a line per running stage with jobs > 1
+    show = echo is not None if report_progress is None else report_progress
+    reporter = progress.default_reporter(show, bool(cfg.get("progress"))) if jobs <= 1 else None
     try:
         if jobs > 1:
             _run_parallel(plan, outputs, workdir, stage_tracking, bool(cfg.get("cache", True)), jobs, int(cfg.get("threads", 0)),
-                          lambda name, out, secs: (say(_stage_line(name, out, secs)), record_stage(tracking, run_id, name, out)))
+                          lambda name, out, secs: (say(_stage_line(name, out, secs)), record_stage(tracking, run_id, name, out)),
+                          board=progress.default_board(show, bool(cfg.get("progress"))))
         else:
             for index, spec in enumerate(plan.stages, 1):
                 t_stage = time.perf_counter()

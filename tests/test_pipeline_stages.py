@@ -198,3 +198,23 @@ def test_stages_on_two_worker_processes_give_the_same_pipeline(base_cfg, tmp_pat
         with pytest.raises(StageFailed, match="control/restart.*out of luck at step 1") as info:
             run_pipeline(cfg2)
     assert info.value.stage == "control/restart"
+
+
+def test_the_workers_training_steps_reach_the_parents_stderr(base_cfg, tmp_path, fake_stages, monkeypatch, capsys):
+    import pipelines.executor as executor
+
+    monkeypatch.setattr(executor, "MP_START_METHOD", "fork")
+    monkeypatch.setenv("MOENERF_PROGRESS_EVERY", "0")  # every reported step (stderr is no terminal here)
+    cfg = _cfg(base_cfg, tmp_path)
+    cfg["jobs"] = 2
+    summary = run_pipeline(cfg, report_progress=True)
+    err = capsys.readouterr().err
+    plan = build_plan(cfg)
+    n = len(plan.stages)
+    for i, spec in enumerate(plan.stages, 1):
+        assert f"[stage {i}/{n} {spec.name}] started" in err
+    # the fake trainer reports steps 1, 7, 13, 19 of 20 with loss 1/step and PSNR 10 + step
+    name = "pretrain/expert0"
+    i = [s.name for s in plan.stages].index(name) + 1
+    assert f"[stage {i}/{n} {name}]  step 19/20" in err and "loss 0.05263  PSNR 29.00 dB" in err
+    assert set(summary["stages"]) == {s.name for s in plan.stages}
