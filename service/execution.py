@@ -138,9 +138,10 @@ class Heartbeat:
     stage runs in its own process); otherwise the stage finishes and the job stays cancelled."""
 
     def __init__(self, job_store: JobStore, job_id: str, key: str, owner: str, ttl: float, logs: JobLogHandler,
-                 interrupt: bool):
+                 interrupt: bool, stage: str | None = None, recorder: Any = None):
         self.job_store, self.job_id, self.key, self.owner, self.ttl = job_store, job_id, key, owner, ttl
         self.logs, self.interrupt = logs, interrupt
+        self.stage, self.recorder = stage, recorder  # the job view's step/ETA of the running stage
         self.interval = max(0.2, min(ttl / 3.0, 5.0))
         self.cancelled = threading.Event()
         self._stop = threading.Event()
@@ -162,6 +163,9 @@ class Heartbeat:
                     log.warning("stage lock %s was taken over (lease expired)", self.key[:12])
                 self.job_store.touch(self.job_id)
                 self.logs.flush()
+                figures = self.recorder.snapshot(only_new=True) if self.recorder is not None else None
+                if figures:
+                    self.job_store.record_progress(self.job_id, self.stage, figures)
                 if self.job_store.job_state(self.job_id) == "cancelled" and not self.cancelled.is_set():
                     self.cancelled.set()
                     if self.interrupt and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
@@ -222,16 +226,21 @@ def execute_stage(js: JobStore, settings: Settings, job_id: str, name: str, roun
             return {"stage": name, "action": "wait", "wait": True, "reason": decision.reason}
         if decision.action != "run":
             return {"stage": name, "action": decision.action, "reason": decision.reason}
+        from pipelines import progress  # torch-free
+
         handler = JobLogHandler(js, job_id, name, settings.secrets())
         root = logging.getLogger()
         root.addHandler(handler)
         started = time.monotonic()
-        beat = Heartbeat(js, job_id, key, owner, settings.stage_lock_ttl, handler, interrupt)
+        recorder = progress.Recorder()
+        beat = Heartbeat(js, job_id, key, owner, settings.stage_lock_ttl, handler, interrupt, name, recorder)
+        position = [st.name for st in job.stages].index(name) + 1
         try:
             with interruptible(interrupt), beat:
                 log.info("stage %s: attempt %d on %s", name, decision.attempt, owner.split(":")[0])
                 try:
-                    outputs = runner(decision.spec, decision.inputs, str(settings.work_root), tracking())
+                    with progress.stage(recorder, position, len(job.stages), decision.spec):
+                        outputs = runner(decision.spec, decision.inputs, str(settings.work_root), tracking())
                 except Exception as exc:
                     reason = exception_line(exc)
                     log.error("stage %s failed: %s", name, reason)

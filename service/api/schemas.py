@@ -46,6 +46,18 @@ class SweepRequest(JobRequest):
     grid: dict[str, list[Any]] = Field(default_factory=dict, description="config key -> values")
 
 
+class StageProgress(BaseModel):
+    """Where a running stage's training is (updated every few seconds by its worker)."""
+
+    index: int = Field(description="the stage's position in the plan, from 1")
+    count: int = Field(description="stages in the plan")
+    step: int = Field(description="the last training step reported")
+    total: int | None = Field(None, description="the step the stage ends at")
+    eta_seconds: float | None = Field(None, description="time left at the rate measured since the stage started")
+    loss: float | None = None
+    psnr: float | None = Field(None, description="training PSNR (dB) at that step")
+
+
 class StageOut(BaseModel):
     name: str
     kind: str
@@ -60,6 +72,7 @@ class StageOut(BaseModel):
     mlflow_url: str | None = None
     cached: bool | None = Field(None, description="outputs came from the stage cache")
     training: dict[str, Any] | None = Field(None, description="start_step, steps_run, ... of a training stage")
+    progress: StageProgress | None = Field(None, description="step, total, ETA, loss, PSNR while the stage trains")
     error: str | None = None
 
 

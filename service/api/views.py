@@ -7,7 +7,7 @@ from pathlib import Path
 
 from fastapi import Request
 
-from service.api.schemas import JobOut, JobSummary, MlflowOut, StageOut, SweepOut
+from service.api.schemas import JobOut, JobSummary, MlflowOut, StageOut, StageProgress, SweepOut
 from service.settings import Settings
 from service.store import Job, Sweep
 
@@ -21,6 +21,15 @@ def progress(job: Job) -> dict[str, int]:
     for stage in job.stages:
         counts[stage.state] = counts.get(stage.state, 0) + 1
     return counts
+
+
+def _stage_progress(live: dict | None) -> StageProgress | None:
+    if not live:
+        return None
+    try:
+        return StageProgress(**{k: live.get(k) for k in StageProgress.model_fields})
+    except ValueError:  # written by another version of the worker
+        return None
 
 
 def _links(job: Job) -> dict[str, str]:
@@ -56,12 +65,13 @@ def job_out(request: Request, job: Job) -> JobOut:
     stages = []
     for st in job.stages:
         out = st.outputs or {}
+        live = out.get("progress") if st.state == "running" and isinstance(out.get("progress"), dict) else None
         stages.append(StageOut(
             name=st.name, kind=st.kind, key=st.key, state=st.state, attempts=st.attempts, deps=list(st.deps),
             started_at=st.started_at, finished_at=st.finished_at, seconds=_seconds(st.started_at, st.finished_at),
             mlflow_run_id=st.mlflow_run_id, mlflow_url=ui_link(settings, exp, st.mlflow_run_id),
             cached=out.get("cached"), training=out.get("training") if isinstance(out.get("training"), dict) else None,
-            error=st.error,
+            progress=_stage_progress(live), error=st.error,
         ))
     uri = shown_uri(settings, settings.tracking_uri)
     hint = None if settings.ui_url else (f"mlflow ui --backend-store-uri {uri}" if uri.startswith("sqlite:") else None)

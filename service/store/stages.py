@@ -127,6 +127,12 @@ class StagesMixin(StoreBase):
             states = s.scalars(select(Job.state).where(Job.sweep_id == sweep_id)).all()
             return run_id, list(states)
 
+    def record_progress(self, job_id: str, name: str, figures: dict[str, Any]) -> None:
+        """A running stage's latest step/ETA (its outputs until it finishes, which replace them)."""
+        with self.session() as s:
+            s.execute(update(Stage).where(Stage.job_id == job_id, Stage.name == name, Stage.state == StageState.running.value)
+                      .values(outputs={"progress": figures}))
+
     def touch(self, job_id: str) -> None:
         with self.session() as s:
             s.execute(update(Job).where(Job.id == job_id).values(heartbeat_at=utcnow()))
