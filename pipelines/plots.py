@@ -34,7 +34,8 @@ def plot_pareto(models: list[dict[str, Any]], cost_key: str, xlabel: str, path: 
         if c is None or p is None:
             continue
         ax.scatter([c], [p], color=colours.get(m["role"], "tab:green"), s=40, zorder=3)
-        ax.annotate(m.get("plot_label") or display_name(m["label"]), (c, p), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        ax.annotate(f"{m.get('plot_label') or display_name(m['label'])} {p:.2f}", (c, p), textcoords="offset points",
+                    xytext=(4, 4), fontsize=8)  # the value itself: differences of tenths of a dB are read, not guessed
     front = pareto_front(pts)
     if len(front) > 1:
         ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "--", color="tab:orange", label="Pareto front", zorder=2)

@@ -95,21 +95,19 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
         from pipelines.parent_run import finish_parent
 
         report = outputs.get("report") or {}
+        # per model only what a sweep's runs table plots (PSNR against cost); SSIM, LPIPS, CIs, ... are in
+        # the evaluate runs, report.json and the description
         for m in report.get("models", []):
-            tracker.log_metrics(run_id, {f"{key}/{m['label']}": m[key] for key in
-                                         ("psnr", "val_psnr", "ssim", "lpips", "gflops_per_image", "nonzero_parameters",
-                                          "train_seconds", "total_train_seconds", "total_cpu_seconds") if m.get(key) is not None})
-            ci = m.get("psnr_ci") or {}
-            if ci.get("ci_low") is not None:
-                tracker.log_metrics(run_id, {f"psnr_ci_low/{m['label']}": ci["ci_low"], f"psnr_ci_high/{m['label']}": ci["ci_high"]})
+            tracker.log_metrics(run_id, {f"{key}/{m['label']}": m[key] for key in PARENT_MODEL_METRICS if m.get(key) is not None})
         for row in comparison_rows(report.get("models", [])):
             d = row.get("vs_best_control") or {}
             if d.get("mean") is not None:
-                tracker.log_metrics(run_id, {f"gain_vs_best_control/{row['label']}": d["mean"],
-                                             f"gain_significant/{row['label']}": float(bool(d.get("significant")))})
+                tracker.log_metrics(run_id, {f"gain_vs_best_control/{row['label']}": d["mean"]})
         finish_parent(tracker, run_id, report.get("models", []), outputs)  # headline metrics, description
-        for path in (report.get("files") or {}).values():
+        for name, path in (report.get("files") or {}).items():
             tracker.log_artifact(run_id, Path(workdir) / path, "report")
+            if name in PARENT_PLOTS:  # the chart view's image grid: PSNR on an axis that shows 1 dB
+                log_plot(tracker, run_id, Path(workdir) / path, f"plot/{name}")
         if seconds is not None:
             tracker.log_metrics(run_id, {"pipeline_seconds": seconds})
     except BaseException as exc:
@@ -117,6 +115,19 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
             tracker.end_run(run_id, "FAILED", exc)
         raise
     tracker.end_run(run_id, "FINISHED")
+
+
+PARENT_MODEL_METRICS = ("psnr", "val_psnr", "gflops_per_image", "total_cpu_seconds")
+PARENT_PLOTS = ("psnr_vs_gflops", "psnr_vs_time", "expert_share")
+
+
+def log_plot(tracker, run_id: str, path: Path, key: str) -> None:
+    """A report figure as an MLflow image (``log_image``), shown in the run's chart view."""
+    import numpy as np
+    from PIL import Image
+
+    with Image.open(path) as im:
+        tracker.client.log_image(run_id, np.asarray(im.convert("RGB")), key=key, step=0)
 
 
 def comparison_rows(models: list[dict[str, Any]]) -> list[dict[str, Any]]:

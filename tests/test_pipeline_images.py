@@ -49,3 +49,35 @@ def test_evaluate_runs_log_triptychs_and_gate_legends(tmp_path, mlflow_template)
         assert any(p.startswith("images/gate~r_0+step+0") for p in images) == (name == "evaluate/top1"), (name, images)
         gates = [a.path for a in client.list_artifacts(run_id, "gate")]
         assert (gates == ["gate/r_0_gate_legend.png"]) == (name == "evaluate/top1"), (name, gates)
+
+
+def test_the_parent_run_gets_few_metrics_and_the_report_plots_as_images(tmp_path, mlflow_template):  # noqa: F811
+    """The pipeline run's chart view: PSNR-per-model plots (log_image) and a handful of metric
+    families, not every figure of every model."""
+    from mlflow import MlflowClient
+    from PIL import Image
+
+    from pipelines.plots import plot_pareto
+    from pipelines.run import PARENT_MODEL_METRICS, finish_pipeline_run
+    from pipelines.tracking import Tracker
+
+    tracking = sqlite_tracking(mlflow_template, tmp_path)
+    models = [{"label": "baseline", "role": "baseline", "psnr": 30.0, "val_psnr": 30.2, "ssim": 0.9, "lpips": 0.1,
+               "gflops_per_image": 2.0, "total_cpu_seconds": 10.0, "psnr_ci": {"ci_low": 29.5, "ci_high": 30.5, "n": 2}},
+              {"label": "top1", "role": "moe", "psnr": 31.0, "val_psnr": 31.1, "ssim": 0.92, "lpips": 0.08,
+               "gflops_per_image": 1.0, "total_cpu_seconds": 12.0}]
+    plot = plot_pareto(models, "gflops_per_image", "GFLOPs per image", tmp_path / "psnr_vs_gflops.png", "t")
+    tracker = Tracker(tracking)
+    run_id = tracker.start_run("pipeline:t")
+    finish_pipeline_run(tracking, run_id, tmp_path, {"report": {"models": models, "files": {"psnr_vs_gflops": plot.name}}})
+    client = MlflowClient(tracking["uri"])
+    run = client.get_run(run_id)
+    families = {k.split("/")[0] for k in run.data.metrics if "/" in k}
+    assert families <= set(PARENT_MODEL_METRICS) | {"gain_vs_best_control"} and "psnr" in families
+    assert not any(k.startswith(("ssim/", "lpips/", "psnr_ci")) for k in run.data.metrics)
+    assert run.data.metrics["psnr_gain_db"] == pytest.approx(1.0, abs=1e-12)  # 31 - 30, one subtraction
+    images = [a.path for a in client.list_artifacts(run_id, "images")]
+    logged = [p for p in images if p.startswith("images/plot~psnr_vs_gflops+step+0") and p.endswith(".png")]
+    assert logged, images
+    with Image.open(plot) as src, Image.open(client.download_artifacts(run_id, logged[0], str(tmp_path / "dl"))) as got:
+        assert got.size == src.size
