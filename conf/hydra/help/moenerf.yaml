@@ -40,9 +40,11 @@ template: |
     seed=0                     the run's seed; -m seed=0,1,2 runs one job per seed
     train.pretrain.steps / train.finetune.steps   iterations per stage
     tracking=local|server|off  where MLflow runs go (local: <workdir>/mlflow.db)
-    progress=true              also the trainer's own tqdm bar (stage progress is always shown:
-                               a live line on a terminal, else a line every 30 s,
-                               MOENERF_PROGRESS_EVERY=seconds; not with jobs>1)
+    jobs=2                     stages at once, each on its own worker process (quick: 2)
+    progress=true              also the trainer's own tqdm bar (stage progress is always shown on
+                               stderr: "stage i/N name  step/total  ETA  loss  PSNR", a live line
+                               per running stage on a terminal, else a line every 30 s,
+                               MOENERF_PROGRESS_EVERY=seconds)
 
   == Examples ==
     python -m pipelines.run experiment=quick
