@@ -127,6 +127,7 @@ class Reporter:
     def _show(self, text: str) -> None:
         self._last_line = self.clock()
         if self.live:
+            text = text[: shutil.get_terminal_size((100, 24)).columns - 1]  # a wrapped line cannot be rewritten by \r
             pad = max(self._width - len(text), 0)
             self.stream.write("\r" + text + " " * pad)
             self._width = len(text)
