@@ -39,6 +39,12 @@ _QUEUE = None  # the worker's end of the progress queue (set by _init_worker)
 def _init_worker(queue, warm: bool) -> None:
     global _QUEUE
     _QUEUE = queue
+    if queue is not None:  # the parent draws live lines: what a worker prints goes above them
+        import sys
+
+        from pipelines.progress import QueueStream
+
+        sys.stdout = sys.stderr = QueueStream(queue)
     if warm:
         _warm_worker()
 

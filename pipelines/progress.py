@@ -15,6 +15,7 @@ stage; the service records the latest figures with a :class:`Recorder` (its job 
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import shutil
 import sys
@@ -159,6 +160,33 @@ class QueueReporter:
         self._put("end", self.name)
 
 
+class QueueStream(io.TextIOBase):
+    """A worker's ``sys.stdout`` / ``sys.stderr`` while a :class:`Board` draws the terminal: each
+    line it is given goes through the queue and is printed above the live lines (a line a worker
+    wrote straight to the terminal would shift them and leave stale copies behind)."""
+
+    def __init__(self, queue: Any) -> None:
+        super().__init__()
+        self.queue = queue
+        self._partial = ""
+
+    def writable(self) -> bool:
+        return True
+
+    def isatty(self) -> bool:
+        return False  # nothing in a worker may draw in place
+
+    def write(self, text: str) -> int:
+        *lines, self._partial = (self._partial + text).split("\n")
+        for line in lines:
+            with contextlib.suppress(Exception):
+                self.queue.put_nowait(("print", "", line))
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+
 class Recorder:
     """Keeps the latest figures of the current stage (:meth:`snapshot`: stage, index, count, step,
     total, eta_seconds, loss, psnr), for a caller that shows them elsewhere (the service's job view);
@@ -212,6 +240,11 @@ class Board:
         self._ended: set[str] = set()  # a late event of a finished stage is dropped
 
     def event(self, kind: str, name: str, *args: Any) -> None:
+        if kind == "print":  # a line a worker printed
+            with self.above():
+                self.stream.write(args[0] + "\n")
+                self.stream.flush()
+            return
         if name in self._ended:
             return
         if kind == "begin":

@@ -147,3 +147,20 @@ def test_recorder_keeps_the_latest_step_and_eta():
     assert eta == pytest.approx(14.0, rel=1e-12, abs=0)  # (100 - 30) / (20 / 4): a few float divisions
     assert snap == {"stage": "pretrain/expert0", "index": 2, "count": 5, "step": 30, "total": 100, "loss": 0.25, "psnr": 25.0}
     assert rec.snapshot(only_new=True) is None and rec.snapshot()["step"] == 30
+
+
+def test_what_a_worker_prints_goes_above_the_live_lines():
+    import queue
+
+    q, out, clock = queue.Queue(), io.StringIO(), Clock()
+    board = progress.Board(out, live=True, clock=clock, width=200)
+    board.event("begin", "pretrain/expert0", 2, 9, 100)
+    stream = progress.QueueStream(q)
+    stream.write("moenerf: resuming from ")
+    stream.write("step 20 of 30\nsecond line\npartial")
+    board.drain(q)
+    text = out.getvalue()
+    # the block (one line) is erased, the worker's lines printed, the block drawn again below them
+    assert text.endswith("\x1b[1F\x1b[Jmoenerf: resuming from step 20 of 30\n\x1b[2K[stage 2/9 pretrain/expert0] started\n"
+                         "\x1b[1F\x1b[Jsecond line\n\x1b[2K[stage 2/9 pretrain/expert0] started\n")
+    assert "partial" not in text and not stream.isatty()
