@@ -4,8 +4,9 @@ The URL formats are MLflow 3.18's UI routes (a hash router; ``mlflow/server/js``
 package: ``getExperimentPageRoute``, ``getRunPageRoute``, ``getCompareRunPageRoute``):
 
 - experiment: ``#/experiments/<id>``; ``workflowType=machine_learning`` opens it in the
-  machine-learning mode instead of 3.x's GenAI default, ``isComparingRuns=true`` on the chart
-  view, ``searchFilter`` filters the runs table;
+  machine-learning mode instead of 3.x's GenAI default, ``compareRunsMode=CHART`` opens the chart
+  view (``TABLE`` is the default; the UI's ``compareRunsMode`` query key), ``searchFilter`` filters
+  the runs table;
 - run: ``#/experiments/<id>/runs/<run id>``;
 - compare: ``#/compare-runs?runs=[ids as JSON]&experiments=[ids as JSON]``.
 
@@ -71,7 +72,7 @@ def evaluate_filter(parent_run_id: str) -> str:
 def evaluations_url(base: str, experiment_id: str, parent_run_id: str) -> str:
     """Known before any stage ran: the chart view of this pipeline's evaluate runs."""
     # the runs tab's own route: /experiments/<id> redirects there and drops searchFilter on the way
-    query = _query({"workflowType": ML_MODE, "searchFilter": evaluate_filter(parent_run_id), "isComparingRuns": "true"})
+    query = _query({"workflowType": ML_MODE, "searchFilter": evaluate_filter(parent_run_id), "compareRunsMode": "CHART"})
     return f"{base}/#/experiments/{experiment_id}/runs?{query}"
 
 

@@ -54,7 +54,7 @@ def test_url_formats():
     assert route == "/compare-runs" and json.loads(q["runs"]) == ["a", "b"] and json.loads(q["experiments"]) == ["7"]
     assert q["workflowType"] == "machine_learning"
     route, q = _fragment_query(evaluations_url("http://h:1", "7", "p1"))
-    assert route == "/experiments/7/runs" and q["isComparingRuns"] == "true" and "'p1'" in q["searchFilter"]
+    assert route == "/experiments/7/runs" and q["compareRunsMode"] == "CHART" and "'p1'" in q["searchFilter"]
     assert start_lines(None, "7", "p1") == []
 
 
