@@ -107,7 +107,7 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
         for name, path in (report.get("files") or {}).items():
             tracker.log_artifact(run_id, Path(workdir) / path, "report")
             if name in PARENT_PLOTS:  # the chart view's image grid: PSNR on an axis that shows 1 dB
-                log_plot(tracker, run_id, Path(workdir) / path, f"plot/{name}")
+                log_plot(tracker, run_id, Path(workdir) / path, f"comparison/{name}")  # "comparison" sorts first
         if seconds is not None:
             tracker.log_metrics(run_id, {"pipeline_seconds": seconds})
     except BaseException as exc:

@@ -77,7 +77,7 @@ def test_the_parent_run_gets_few_metrics_and_the_report_plots_as_images(tmp_path
     assert not any(k.startswith(("ssim/", "lpips/", "psnr_ci")) for k in run.data.metrics)
     assert run.data.metrics["psnr_gain_db"] == pytest.approx(1.0, abs=1e-12)  # 31 - 30, one subtraction
     images = [a.path for a in client.list_artifacts(run_id, "images")]
-    logged = [p for p in images if p.startswith("images/plot~psnr_vs_gflops+step+0") and p.endswith(".png")]
+    logged = [p for p in images if p.startswith("images/comparison~psnr_vs_gflops+step+0") and p.endswith(".png")]
     assert logged, images
     with Image.open(plot) as src, Image.open(client.download_artifacts(run_id, logged[0], str(tmp_path / "dl"))) as got:
         assert got.size == src.size
