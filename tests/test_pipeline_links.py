@@ -72,11 +72,11 @@ def test_printed_links_resolve_through_the_mlflow_ui(tmp_path, fake_stages, mlfl
 
     port = _free_port()
     server = subprocess.Popen([sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", tracking["uri"],
-                               "--host", "127.0.0.1", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               "--host", "127.0.0.1", "--port", str(port), "--workers", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               start_new_session=True)  # its own group: uvicorn workers end with it
     base = f"http://127.0.0.1:{port}"
     try:
-        end = time.monotonic() + 90
+        end = time.monotonic() + 240  # start-up took ~100 s on a loaded 2-core machine (with its default 4 workers)
         while True:
             try:
                 urllib.request.urlopen(f"{base}/health", timeout=2)
