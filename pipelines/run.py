@@ -95,21 +95,19 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
         from pipelines.parent_run import finish_parent
 
         report = outputs.get("report") or {}
+        # per model only what a sweep's runs table plots (PSNR against cost); SSIM, LPIPS, CIs, ... are in
+        # the evaluate runs, report.json and the description
         for m in report.get("models", []):
-            tracker.log_metrics(run_id, {f"{key}/{m['label']}": m[key] for key in
-                                         ("psnr", "val_psnr", "ssim", "lpips", "gflops_per_image", "nonzero_parameters",
-                                          "train_seconds", "total_train_seconds", "total_cpu_seconds") if m.get(key) is not None})
-            ci = m.get("psnr_ci") or {}
-            if ci.get("ci_low") is not None:
-                tracker.log_metrics(run_id, {f"psnr_ci_low/{m['label']}": ci["ci_low"], f"psnr_ci_high/{m['label']}": ci["ci_high"]})
+            tracker.log_metrics(run_id, {f"{key}/{m['label']}": m[key] for key in PARENT_MODEL_METRICS if m.get(key) is not None})
         for row in comparison_rows(report.get("models", [])):
             d = row.get("vs_best_control") or {}
             if d.get("mean") is not None:
-                tracker.log_metrics(run_id, {f"gain_vs_best_control/{row['label']}": d["mean"],
-                                             f"gain_significant/{row['label']}": float(bool(d.get("significant")))})
+                tracker.log_metrics(run_id, {f"gain_vs_best_control/{row['label']}": d["mean"]})
         finish_parent(tracker, run_id, report.get("models", []), outputs)  # headline metrics, description
-        for path in (report.get("files") or {}).values():
+        for name, path in (report.get("files") or {}).items():
             tracker.log_artifact(run_id, Path(workdir) / path, "report")
+            if name in PARENT_PLOTS:  # the chart view's image grid: PSNR on an axis that shows 1 dB
+                log_plot(tracker, run_id, Path(workdir) / path, f"comparison/{name}")  # "comparison" sorts first
         if seconds is not None:
             tracker.log_metrics(run_id, {"pipeline_seconds": seconds})
     except BaseException as exc:
@@ -117,6 +115,19 @@ def finish_pipeline_run(tracking: dict[str, Any] | None, run_id: str | None, wor
             tracker.end_run(run_id, "FAILED", exc)
         raise
     tracker.end_run(run_id, "FINISHED")
+
+
+PARENT_MODEL_METRICS = ("psnr", "val_psnr", "gflops_per_image", "total_cpu_seconds")
+PARENT_PLOTS = ("psnr_vs_gflops", "psnr_vs_time", "expert_share")
+
+
+def log_plot(tracker, run_id: str, path: Path, key: str) -> None:
+    """A report figure as an MLflow image (``log_image``), shown in the run's chart view."""
+    import numpy as np
+    from PIL import Image
+
+    with Image.open(path) as im:
+        tracker.client.log_image(run_id, np.asarray(im.convert("RGB")), key=key, step=0)
 
 
 def comparison_rows(models: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -223,13 +234,14 @@ def run_pipeline(cfg: dict[str, Any], workdir: str | Path | None = None, *, pare
             say(line)
     outputs: dict[str, dict[str, Any]] = {}
     jobs = int(cfg.get("jobs") or 1)
-    # stage-by-stage progress; parallel stages would fight over one line, so only when sequential
-    reporter = progress.default_reporter(echo is not None if report_progress is None else report_progress,
-                                         bool(cfg.get("progress"))) if jobs <= 1 else None
+    # stage-by-stage progress on stderr: one line for one stage at a time, a line per running stage with jobs > 1
+    show = echo is not None if report_progress is None else report_progress
+    reporter = progress.default_reporter(show, bool(cfg.get("progress"))) if jobs <= 1 else None
     try:
         if jobs > 1:
             _run_parallel(plan, outputs, workdir, stage_tracking, bool(cfg.get("cache", True)), jobs, int(cfg.get("threads", 0)),
-                          lambda name, out, secs: (say(_stage_line(name, out, secs)), record_stage(tracking, run_id, name, out)))
+                          lambda name, out, secs: (say(_stage_line(name, out, secs)), record_stage(tracking, run_id, name, out)),
+                          board=progress.default_board(show, bool(cfg.get("progress"))))
         else:
             for index, spec in enumerate(plan.stages, 1):
                 t_stage = time.perf_counter()

@@ -54,7 +54,7 @@ def test_url_formats():
     assert route == "/compare-runs" and json.loads(q["runs"]) == ["a", "b"] and json.loads(q["experiments"]) == ["7"]
     assert q["workflowType"] == "machine_learning"
     route, q = _fragment_query(evaluations_url("http://h:1", "7", "p1"))
-    assert route == "/experiments/7/runs" and q["isComparingRuns"] == "true" and "'p1'" in q["searchFilter"]
+    assert route == "/experiments/7/runs" and q["compareRunsMode"] == "CHART" and "'p1'" in q["searchFilter"]
     assert start_lines(None, "7", "p1") == []
 
 
@@ -72,11 +72,11 @@ def test_printed_links_resolve_through_the_mlflow_ui(tmp_path, fake_stages, mlfl
 
     port = _free_port()
     server = subprocess.Popen([sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", tracking["uri"],
-                               "--host", "127.0.0.1", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               "--host", "127.0.0.1", "--port", str(port), "--workers", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               start_new_session=True)  # its own group: uvicorn workers end with it
     base = f"http://127.0.0.1:{port}"
     try:
-        end = time.monotonic() + 90
+        end = time.monotonic() + 240  # start-up took ~100 s on a loaded 2-core machine (with its default 4 workers)
         while True:
             try:
                 urllib.request.urlopen(f"{base}/health", timeout=2)
