@@ -51,12 +51,16 @@ class OccupancyGrid:
         return float(self.occupied.float().mean())
 
     @torch.no_grad()
-    def carve(self, c2w: Tensor, alphas: Tensor, focal: float, threshold: float = 0.02) -> float:
+    def carve(self, c2w: Tensor, alphas: Tensor, focal: float, threshold: float = 0.02,
+              principal: tuple[float, float] | None = None) -> float:
         """Space carving from the training views' alpha: a voxel whose centre projects onto a
         background pixel (alpha <= threshold after a 3x3 max filter) of any view it falls in is
         empty.  Run once before training; later :meth:`update` calls keep carved voxels empty.
-        c2w: [N, 4, 4] OpenGL camera-to-world; alphas: [N, H, W].  Returns the occupied fraction."""
+        c2w: [N, 4, 4] OpenGL camera-to-world; alphas: [N, H, W]; principal: (cx, cy) in pixels,
+        None for the image centre (the cameras' rays use the same, :mod:`moenerf.cameras`).
+        Returns the occupied fraction."""
         n, h, w = alphas.shape
+        cx, cy = (0.5 * w, 0.5 * h) if principal is None else (float(principal[0]), float(principal[1]))
         cover = F.max_pool2d(alphas[:, None].float(), kernel_size=3, stride=1, padding=1)[:, 0] > threshold
         r = self.resolution
         lin = (torch.arange(r, dtype=torch.float32) + 0.5) / r
@@ -69,8 +73,8 @@ class OccupancyGrid:
             cam = centres @ w2c[i, :3, :3].T + w2c[i, :3, 3]
             z = -cam[:, 2]  # OpenGL: the camera looks down -z
             inv_z = 1.0 / z.clamp(min=1e-6)
-            u = focal * cam[:, 0] * inv_z + 0.5 * w
-            v = -focal * cam[:, 1] * inv_z + 0.5 * h
+            u = focal * cam[:, 0] * inv_z + cx
+            v = -focal * cam[:, 1] * inv_z + cy
             inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
             pix = v.long().clamp(0, h - 1) * w + u.long().clamp(0, w - 1)
             keep &= ~(inside & ~flat_cover[i][pix])

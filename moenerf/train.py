@@ -165,9 +165,10 @@ def train_field(
     check_finite_field(field, "training" if start_step == 0 else f"resumed training at step {start_step}")
     if occupancy is None and cfg.carve and cfg.occupancy_resolution > 0:
         split = scene.split("train")
-        if bool((split.alphas <= cfg.carve_threshold).any()):
+        # carving projects world points through the cameras: not for a box in NDC space
+        if split.ndc_near is None and bool((split.alphas <= cfg.carve_threshold).any()):
             occupancy = OccupancyGrid(field.aabb, cfg.occupancy_resolution)
-            occupancy.carve(split.c2w, split.alphas, split.focal, cfg.carve_threshold)
+            occupancy.carve(split.c2w, split.alphas, split.focal, cfg.carve_threshold, split.principal)
     field.train()
 
     origins, dirs, target = training_rays(scene, field.aabb, device)

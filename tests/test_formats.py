@@ -127,21 +127,40 @@ def _llff_reference(sims, scene) -> tuple[torch.Tensor, torch.Tensor, list[int]]
     return o, d, scene.meta["llff"]["test_views"]
 
 
+N_LLFF = sum(COUNTS.values())  # 14 forward-facing views: the simulator writes train + val + test in one sequence
+
+
 def test_llff_holds_out_every_8th_view_and_reads_the_downscaled_folder(sims):
     scene = load_llff(sims["llff"])
-    n = COUNTS["num_train"] + COUNTS["num_test"]  # 12 forward-facing views
     assert scene.meta["llff"]["test_views"] == [0, 8]
-    assert scene.split("train").num_images == n - 2 and scene.split("test").names == ["images/000", "images/008"]
+    assert scene.split("train").num_images == N_LLFF - 4 and scene.split("test").names == ["images/000", "images/008"]
     small = load_llff(sims["llff"], downscale=4)
     assert small.meta["images"] == "images_4" and small.split("train").height == RES // 4
     assert small.split("train").focal == pytest.approx(scene.split("train").focal / 4, rel=1e-12)
 
 
+def test_llff_validation_views_are_disjoint_from_test_and_train(sims):
+    # the rule: view i is test when i % 8 == 0, val when i % 8 == 4, train otherwise
+    scene = load_llff(sims["llff"])
+    names = {s: scene.split(s).names for s in ("train", "val", "test")}
+    assert names["val"] == ["images/004", "images/012"] and scene.meta["llff"]["val_views"] == [4, 12]
+    assert not set(names["val"]) & set(names["test"]) and not set(names["val"]) & set(names["train"])
+    assert not set(names["train"]) & set(names["test"])
+    assert sorted(sum(names.values(), [])) == [f"images/{i:03d}" for i in range(N_LLFF)]
+    # the published protocol (train on every non-test view) leaves no val split
+    paper = load_llff(sims["llff"], val_offset=None)
+    assert "val" not in paper.splits and paper.split("train").num_images == N_LLFF - 2
+    assert paper.meta["llff"]["val_views"] == []
+    with pytest.raises(ValueError, match=r"val_offset must be None or an integer in \[1, 7\], got 0"):
+        load_llff(sims["llff"], val_offset=0)
+
+
 def test_llff_world_rays_round_trip(sims):
     scene = load_llff(sims["llff"], ndc=False)
     o_ref, d_ref, test_ids = _llff_reference(sims, scene)
-    train_ids = [i for i in range(len(o_ref)) if i not in test_ids]
-    for split, ids in (("train", train_ids), ("test", test_ids)):
+    val_ids = scene.meta["llff"]["val_views"]
+    train_ids = [i for i in range(len(o_ref)) if i not in test_ids + val_ids]
+    for split, ids in (("train", train_ids), ("val", val_ids), ("test", test_ids)):
         o, d = scene.split(split).rays()
         torch.testing.assert_close(o.double(), o_ref[ids], atol=ATOL, rtol=0)
         torch.testing.assert_close(d.double(), d_ref[ids], atol=ATOL, rtol=0)
@@ -244,7 +263,7 @@ def test_llff_bad_data_names_the_file(sims, tmp_path):
     assert f"{npy}: expected an [N, 17] array" in _error(load_llff, root)
     np.save(npy, good)
     (root / "images" / "005.png").unlink()
-    assert f"{root / 'images'}: 11 images for the 12 poses of {npy}" in _error(load_llff, root)
+    assert f"{root / 'images'}: {N_LLFF - 1} images for the {N_LLFF} poses of {npy}" in _error(load_llff, root)
     npy.write_bytes(b"garbage")
     assert f"{npy}: not a readable .npy array" in _error(load_llff, root)
     npy.unlink()
@@ -276,3 +295,59 @@ def test_a_dense_expert_trains_and_renders_in_the_ndc_box(sims):
     assert losses and all(np.isfinite(losses))
     out = evaluate_field(res.field, scene, EvalConfig(write_renders=False), None)
     assert out["metrics"]["psnr"]["mean"] > 5.0 and out["scene"]["aabb"][0][2] == -1.0
+
+
+# ---- the simulated LLFF bounds and the forward-facing scene -----------------------------------------
+def _sphere_before_a_wall(opacity: float | None = None, wall: bool = True) -> dict:
+    """A ball of radius 0.5 at the origin, seen from (4, 0, 0) along -x; optionally a wall (a disc
+    perpendicular to x) 10 units in front of the cameras."""
+    ball = {"albedo": {"color": [0.8, 0.2, 0.2]}}
+    if opacity is not None:
+        ball["transparency"] = {"opacity": opacity}
+    objects = [{"shape": "sphere", "radius": 0.5, "material": "ball"}]
+    if wall:
+        objects.append({"shape": "disc", "radius": 30.0, "material": "wall", "position": [-6.0, 0.0, 0.0],
+                        "rotation": [0.0, 90.0, 0.0]})
+    return {"materials": {"ball": ball, "wall": {"albedo": {"color": [0.5, 0.5, 0.5]}}}, "objects": objects,
+            "cameras": {"radius": 4.0, "elevation": [0.0, 0.0], "resolution": [9, 9]}}
+
+
+def test_a_views_depth_bounds_are_the_nearest_and_farthest_surface_it_sees():
+    from moenerf.data.simulate.cameras import look_at
+    from moenerf.data.simulate.render import compile_scene, render_view
+
+    c2w = look_at(np.array([[4.0, 0.0, 0.0]]), [0.0, 0.0, 0.0])[0]
+    f = 9.0  # odd image: the centre pixel's ray is the optical axis
+    # opaque ball before a wall: nearest = the ball's front (depth 3.5, on the axis ray), farthest = the wall (10)
+    _, bounds = render_view(compile_scene(load_spec(_sphere_before_a_wall())), c2w, 9, 9, f, with_depth_bounds=True)
+    assert bounds == pytest.approx((3.5, 10.0), abs=1e-9)
+    # a semi-transparent ball alone: its back surface (depth 4.5) still adds colour, so it is the farthest
+    alone = compile_scene(load_spec(_sphere_before_a_wall(opacity=0.5, wall=False)))
+    assert render_view(alone, c2w, 9, 9, f, with_depth_bounds=True)[1] == pytest.approx((3.5, 4.5), abs=1e-9)
+    # a view that sees nothing has no bounds
+    away = look_at(np.array([[4.0, 0.0, 0.0]]), [8.0, 0.0, 0.0])[0]
+    assert render_view(alone, away, 9, 9, f, with_depth_bounds=True)[1] is None
+
+
+def test_simulated_llff_bounds_are_what_each_view_sees(tmp_path):
+    root = simulate(_sphere_before_a_wall(), tmp_path / "wall", format="llff", supersample=1, num_train=3, num_val=0, num_test=1)
+    bounds = np.load(root / "poses_bounds.npy")[:, 15:]
+    # every camera is parallel to the axis and the wall is perpendicular to it: far is exactly 10;
+    # the ball's front is at depth 3.5 and pixel rays sample it, so near is a little behind
+    np.testing.assert_allclose(bounds[:, 1], 10.0, atol=1e-9)
+    assert np.all(bounds[:, 0] >= 3.5 - 1e-9) and np.all(bounds[:, 0] < 3.6)
+
+
+def test_the_forward_scene_has_a_far_background_that_ndc_maps_near_z_1(tmp_path):
+    root = simulate("forward", tmp_path / "fw", format="llff", resolution=(12, 9), supersample=1,
+                    num_train=6, num_val=0, num_test=2)
+    near, far = np.load(root / "poses_bounds.npy")[:, 15:].T
+    assert far.min() / near.max() > 10  # content spread in depth before a far backdrop
+    np.testing.assert_allclose(far, 40.0, rtol=1e-3)  # the backdrop faces the rig 40 units away
+    scene = load_llff(root)
+    scaled_far = max(b[1] for b in scene.meta["llff"]["bounds"])
+    assert 1.0 - 2.0 * scene.split("train").ndc_near / scaled_far > 0.9  # NDC z of the backdrop
+    # world rays need a box as deep as the backdrop is far, some 20x the nearest depth
+    world = load_llff(root, ndc=False)
+    extent = (world.aabb[1] - world.aabb[0]).max()
+    assert float(extent) > 10 * min(b[0] for b in world.meta["llff"]["bounds"])

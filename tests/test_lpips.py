@@ -8,6 +8,7 @@ checkpoint cannot be downloaded here, so the test of it runs only when
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
 
@@ -109,7 +110,9 @@ def test_a_torchvision_layout_checkpoint_loads_into_the_right_layers(tmp_path):
     own = model.net.state_dict()
     for k in TORCHVISION_ALEXNET_FEATURES:
         assert torch.equal(own[k], state[k]), k
-    assert model.sources["backbone"] == str(ckpt)
+    # a file outside the lpips packages is named by its file name (no path of this machine) and hash
+    assert model.sources["backbone"] == ALEXNET_FILENAME
+    assert model.sources["sha256"]["backbone"] == hashlib.sha256(ckpt.read_bytes()).hexdigest()
 
 
 def test_bad_checkpoints_are_unavailable_with_a_reason(tmp_path):

@@ -44,3 +44,28 @@ def test_carving_empties_what_any_view_sees_as_background():
     # a density refresh cannot bring carved space back
     grid.update(lambda x: torch.full_like(x[:, 0], 100.0), step=0.05)
     assert not grid.query(torch.tensor([[0.95, 0.95, 0.95]])).any()
+
+
+def test_carving_projects_through_the_principal_point():
+    # One camera at z = 3 looking down -z with its principal point far off the image centre
+    # (as NSVF / Tanks and Temples intrinsics may have it).  Only the pixels around (cx, cy)
+    # see the object, so the optical axis -- which projects onto (cx, cy) -- must stay occupied,
+    # and the point that projects onto the image centre must be carved.  Projecting through the
+    # image centre instead (the old behaviour) would do the opposite.
+    h = w = 32
+    focal, (cx, cy) = 32.0, (10.0, 22.0)
+    c2w = torch.eye(4)[None].clone()
+    c2w[0, 2, 3] = 3.0
+    alphas = torch.zeros(1, h, w)
+    alphas[0, 20:24, 8:12] = 1.0  # rows (v) 20..23, columns (u) 8..11: around (cx, cy)
+    grid = OccupancyGrid(AABB, 16)
+    grid.carve(c2w, alphas, focal, principal=(cx, cy))
+    axis = torch.tensor([[0.0, 0.0, z] for z in (-0.9, -0.3, 0.0, 0.4, 0.9)])
+    assert grid.query(axis).all()
+    # the world point seen at pixel (16, 16), the image centre, at depth 3 (z = 0)
+    centre_ray = torch.tensor([[(16 - cx) * 3 / focal, -(16 - cy) * 3 / focal, 0.0]])
+    assert not grid.query(centre_ray).any()
+    # the default (principal None) is the image centre: then the same axis is carved
+    centred = OccupancyGrid(AABB, 16)
+    centred.carve(c2w, alphas, focal)
+    assert not centred.query(axis).any()

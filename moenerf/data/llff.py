@@ -14,7 +14,11 @@ What is done with it, as the NeRF paper's code and DVGO/TensoRF do:
 - poses become OpenGL axes (:func:`moenerf.data.poses.llff_to_opengl`); the world is scaled
   by ``1 / (0.75 * min(near bounds))`` so the nearest content sits at depth 4/3, and
   recentred on the average pose (its axes become the world axes);
-- every 8th view (0, 8, 16, ...) is the test split, the rest train; val is the test views;
+- every 8th view (0, 8, 16, ...) is the test split, as the NeRF paper and DVGO/TensoRF hold
+  out; the validation split is the views halfway between (4, 12, 20, ...: ``i % 8 == 4``),
+  also held out of training, so selecting on val never looks at a test view (those codes
+  validate on the test views); the rest train.  ``val_offset=None`` trains on every non-test
+  view (the published protocol) and leaves no val split;
 - ``ndc=True`` (the default): rays are mapped to normalised device coordinates with the near
   plane at depth 1 (:func:`moenerf.cameras.ndc_rays`); the scene box is the NDC box the
   training rays span (z in [-1, 1]), near 0 and far the box diagonal -- the experts' grids
@@ -43,6 +47,7 @@ from moenerf.data.poses import check_pose, llff_to_opengl
 from moenerf.data.scene import Scene, Split
 
 HOLDOUT = 8  # every 8th view is held out for testing
+VAL_OFFSET = 4  # ... and the views halfway between them for validation
 BOUND_FACTOR = 0.75  # the nearest bound lands at depth 1 / 0.75 after scaling
 NDC_NEAR = 1.0
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr")
@@ -147,9 +152,16 @@ def load_llff(
     downscale: int = 1,
     ndc: bool = True,
     holdout: int = HOLDOUT,
+    val_offset: int | None = VAL_OFFSET,
 ) -> Scene:
-    """Load an LLFF-format folder into a :class:`Scene` (see the module docstring)."""
+    """Load an LLFF-format folder into a :class:`Scene` (see the module docstring): view ``i``
+    is test when ``i % holdout == 0``, val when ``i % holdout == val_offset``, else train."""
     root = Path(root)
+    if isinstance(holdout, bool) or not isinstance(holdout, int) or holdout < 2:
+        raise ValueError(f"holdout must be an integer >= 2, got {holdout!r}")
+    if val_offset is not None and (isinstance(val_offset, bool) or not isinstance(val_offset, int)
+                                   or not 0 < val_offset < holdout):
+        raise ValueError(f"val_offset must be None or an integer in [1, {holdout - 1}], got {val_offset!r}")
     bg = check_background(background)
     check_downscale(downscale)
     if not root.is_dir():
@@ -168,9 +180,11 @@ def load_llff(
     c2w = np.linalg.inv(recenter)[None] @ c2w
 
     test_ids = [i for i in range(len(c2w)) if i % holdout == 0]
-    train_ids = [i for i in range(len(c2w)) if i % holdout != 0]
+    val_ids = [i for i in range(len(c2w)) if val_offset is not None and i % holdout == val_offset]
+    train_ids = [i for i in range(len(c2w)) if i % holdout not in (0, val_offset)]
     if not train_ids:
-        raise fail(f"{poses_path}: {len(c2w)} views leave none for training (every {holdout}th is held out)")
+        raise fail(f"{poses_path}: {len(c2w)} views leave none for training (every {holdout}th is held out for test"
+                   + (f", every {holdout}th from view {val_offset} for val)" if val_offset is not None else ")"))
     ndc_near = NDC_NEAR if ndc else None
 
     def make(ids: list[int]) -> Split:
@@ -179,7 +193,9 @@ def load_llff(
                      c2w=torch.from_numpy(c2w[ids].astype(np.float32)), focal=focal,
                      names=[names[i] for i in ids], ndc_near=ndc_near)
 
-    splits = {"train": make(train_ids), "val": make(test_ids), "test": make(test_ids)}
+    splits = {"train": make(train_ids), "test": make(test_ids)}
+    if val_ids:
+        splits["val"] = make(val_ids)
     if ndc:
         if np.any(c2w[:, 2, 2] <= 0.0):
             raise fail(f"{poses_path}: a camera does not face -z after recentring; the scene is not forward-facing (load it with ndc=False)")
@@ -189,8 +205,8 @@ def load_llff(
         aabb = world_box(splits["train"], bounds[train_ids])
         near, far = 0.9 * float(bounds.min()), 1.1 * float(bounds.max())
     meta = {"source": "llff", "root": str(root), "downscale": downscale, "images": folder, "ndc": bool(ndc),
-            "holdout": holdout, "aabb_source": "ndc rays" if ndc else "bounds",
+            "holdout": holdout, "val_offset": val_offset, "aabb_source": "ndc rays" if ndc else "bounds",
             "llff": {"scale": scale, "recenter": recenter.tolist(), "bounds": bounds.tolist(),
-                     "test_views": test_ids}}
+                     "test_views": test_ids, "val_views": val_ids}}
     return Scene(name=root.resolve().name, splits=splits, aabb=torch.tensor(aabb, dtype=torch.float32),
                  near=near, far=far, background=bg, meta=meta)

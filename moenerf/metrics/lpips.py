@@ -41,6 +41,7 @@ from moenerf.metrics.lpips_weights import (
     jax_to_torch_layout,
     read_jax_alexnet,
     resolve_weights,
+    weights_sources,
 )
 
 __all__ = ["ALEX_TAP_CHANNELS", "ALEXNET_ENV", "ALEXNET_FILENAME", "HEADS_RELPATH", "LPIPS", "LPIPSUnavailable",
@@ -114,7 +115,7 @@ class LPIPS(nn.Module):
         self.register_buffer("shift", torch.tensor(SCALING_SHIFT).reshape(1, 3, 1, 1))
         self.register_buffer("scale", torch.tensor(SCALING_SCALE).reshape(1, 3, 1, 1))
         self.weights_loaded = False
-        self.sources: dict[str, str] = {}
+        self.sources: dict[str, Any] = {}
         self.requires_grad_(False)
         self.eval()
 
@@ -136,7 +137,7 @@ class LPIPS(nn.Module):
             model.load_backbone(found["backbone"])
             model.load_heads(heads_file)
         model.weights_loaded = True
-        model.sources = {"kind": found["kind"], "backbone": str(found["backbone"]), "heads": str(heads_file)}
+        model.sources = weights_sources(found["kind"], found["backbone"], heads_file)  # portable names + hashes
         return model
 
     def load_jax(self, path: str | os.PathLike) -> None:

@@ -8,7 +8,8 @@ folder named by the environment variable ``MOENERF_SCENE_DIR`` (searched first).
 Output is written through the format's writer -- Blender (``write_blender``, with
 ``aabb``, ``near`` and ``far`` metadata), NSVF (``write_nsvf``: the same cameras, OpenCV
 poses, ``bbox.txt``) or LLFF (``write_llff``: a forward-facing rig, images composited on
-white, per-view depth bounds of the scene box) -- so loading it exercises the same loader
+white, per-view depth bounds of what each view sees; the built-in ``forward`` scene is
+made for it: objects spread in depth before a far textured backdrop) -- so loading it exercises the same loader
 as a real dataset.  NSVF and LLFF folders also get ``simulator.json`` (the spec and the
 settings used).
 """
@@ -121,7 +122,10 @@ def simulate(
     Overrides replace the spec's camera counts, resolution (``N`` or ``(W, H)``)
     and supersampling.  Deterministic: the same spec gives the same bytes.  Blender and
     NSVF get the spec's train/val/test views on its spherical band; LLFF gets
-    ``train + test`` forward-facing views (its loader holds out every 8th for testing).
+    ``train + val + test`` forward-facing views in one sequence (its loader holds out every 8th
+    for testing and the views halfway between for validation) and, as each view's depth bounds,
+    the nearest and farthest depth its rays see -- what LLFF's bounds hold, from the scene's
+    own surfaces instead of SfM points.
     """
     if format not in SIM_FORMATS:
         raise ValueError(f"format must be one of {', '.join(SIM_FORMATS)}, got {format!r}")
@@ -153,8 +157,14 @@ def simulate(
 
         iterator = tqdm(views, desc=f"simulate {spec.name}", unit="view")
     images: dict[str, list[np.ndarray]] = {split: [] for split in poses}
+    seen_depths: list[tuple[float, float] | None] = []  # LLFF: each view's visible depth range
     for split, pose in iterator:
-        images[split].append(render_view(scene, pose, rig.width, rig.height, focal, samples))
+        if format == "llff":
+            image, depths = render_view(scene, pose, rig.width, rig.height, focal, samples, with_depth_bounds=True)
+            seen_depths.append(depths)
+        else:
+            image = render_view(scene, pose, rig.width, rig.height, focal, samples)
+        images[split].append(image)
     for split in poses:
         stack = np.stack(images[split]) if images[split] else np.zeros((0, rig.height, rig.width, 4), np.float32)
         splits[split] = {"images_rgba": stack, "c2w": poses[split]}
@@ -170,7 +180,10 @@ def simulate(
     else:
         views_rgba = splits["views"]
         rgb = np.stack([composite_rgba(v, BACKGROUNDS["white"])[0] for v in views_rgba["images_rgba"]])
-        bounds = view_depth_bounds(views_rgba["c2w"], scene.aabb)
+        bounds = view_depth_bounds(views_rgba["c2w"], scene.aabb)  # a view that sees nothing keeps the box's
+        for i, depths in enumerate(seen_depths):
+            if depths is not None:
+                bounds[i] = depths
         out = write_llff(out_dir, rgb, views_rgba["c2w"], focal, bounds)
     (Path(out) / "simulator.json").write_text(json.dumps(meta, indent=2) + "\n")
     return Path(out)
@@ -178,7 +191,7 @@ def simulate(
 
 def simulated_poses(rig, format: str = "blender") -> dict[str, np.ndarray]:
     """The simulator's cameras for ``format``: ``{split: [N, 4, 4]}`` OpenGL c2w (Blender, NSVF),
-    or ``{"views": ...}`` -- all LLFF views in file order (``rig.train + rig.test`` of them)."""
+    or ``{"views": ...}`` -- all LLFF views in file order (``rig.train + rig.val + rig.test`` of them)."""
     if format == "llff":
-        return {"views": forward_facing_poses(rig, rig.train + rig.test)}
+        return {"views": forward_facing_poses(rig, rig.train + rig.val + rig.test)}
     return {split: split_poses(rig, split) for split in SPLITS}

@@ -39,12 +39,14 @@ class CompiledScene:
 
 @dataclass
 class TraceResult:
-    """Per ray: premultiplied colour [P, 3], alpha [P], first-crossing t [P] (inf: miss), its body [P] (-1)."""
+    """Per ray: premultiplied colour [P, 3], alpha [P], first-crossing t [P] (inf: miss), its body [P] (-1),
+    and the t of the last crossing that still adds colour [P] (inf: miss) -- the farthest visible surface."""
 
     premultiplied: np.ndarray
     alpha: np.ndarray
     first_t: np.ndarray
     first_body: np.ndarray
+    last_t: np.ndarray
 
 
 def compile_scene(spec: SceneSpec) -> CompiledScene:
@@ -82,15 +84,16 @@ def trace(scene: CompiledScene, origins: np.ndarray, dirs: np.ndarray) -> TraceR
     transmittance = np.ones(count)
     first_t = np.full(count, np.inf)
     first_body = np.full(count, -1)
+    last_t = np.full(count, np.inf)
     # Only rays that reach some body's box do any work (most background rays do not).
     lo = np.min([b.world_bounds[0] for b in scene.bodies], axis=0)
     hi = np.max([b.world_bounds[1] for b in scene.bodies], axis=0)
     tn, tf = slab_interval(origins, dirs, lo, hi)
     rows = np.nonzero((tn <= tf) & (tf > 0.0))[0]
     if rows.size:
-        c, a, t, b = _trace_hitting(scene, origins[rows], dirs[rows])
-        colour[rows], transmittance[rows], first_t[rows], first_body[rows] = c, a, t, b
-    return TraceResult(colour, 1.0 - transmittance, first_t, first_body)
+        c, a, t, b, last = _trace_hitting(scene, origins[rows], dirs[rows])
+        colour[rows], transmittance[rows], first_t[rows], first_body[rows], last_t[rows] = c, a, t, b, last
+    return TraceResult(colour, 1.0 - transmittance, first_t, first_body, last_t)
 
 
 def _trace_hitting(scene: CompiledScene, origins, dirs):
@@ -102,11 +105,13 @@ def _trace_hitting(scene: CompiledScene, origins, dirs):
     body_sorted = owners[order]
     colour = np.zeros((count, 3))
     transmittance = np.ones(count)
+    last = np.full(count, np.inf)
     for layer in range(layers):
         t = t_sorted[:, layer]
         live = np.isfinite(t) & (transmittance > 0.0)
         if not live.any():
             break
+        last[live] = t[live]
         for index, body in enumerate(scene.bodies):
             rows = np.nonzero(live & (body_sorted[:, layer] == index))[0]
             if rows.size == 0:
@@ -122,7 +127,7 @@ def _trace_hitting(scene: CompiledScene, origins, dirs):
             colour[rows] += weight[:, None] * np.clip(ctx.radiance, 0.0, 1.0)
             transmittance[rows] *= 1.0 - ctx.opacity
     first = t_sorted[:, 0]
-    return colour, transmittance, first, np.where(np.isfinite(first), body_sorted[:, 0], -1)
+    return colour, transmittance, first, np.where(np.isfinite(first), body_sorted[:, 0], -1), last
 
 
 def camera_rays(c2w: np.ndarray, width: int, height: int, focal: float) -> tuple[np.ndarray, np.ndarray]:
@@ -136,20 +141,34 @@ def camera_rays(c2w: np.ndarray, width: int, height: int, focal: float) -> tuple
 
 
 def render_view(scene: CompiledScene, c2w: np.ndarray, width: int, height: int, focal: float,
-                supersample: int = 1) -> np.ndarray:
-    """One view as straight-alpha RGBA [H, W, 4] float32 (box-filtered ``s x s`` subpixel rays)."""
+                supersample: int = 1, with_depth_bounds: bool = False):
+    """One view as straight-alpha RGBA [H, W, 4] float32 (box-filtered ``s x s`` subpixel rays).
+
+    ``with_depth_bounds``: also return the view's (nearest, farthest) visible depth along the
+    optical axis over all its subpixel rays -- the first crossing nearest the camera and the
+    farthest crossing that still adds colour -- or None when no ray hits anything."""
     s = int(supersample)
     origins, dirs = camera_rays(c2w, width * s, height * s, focal * s)
     premult = np.empty((len(origins), 3))
     alpha = np.empty(len(origins))
+    first = np.empty(len(origins))
+    last = np.empty(len(origins))
     for start in range(0, len(origins), _CHUNK_RAYS):
         part = slice(start, start + _CHUNK_RAYS)
         result = trace(scene, origins[part], dirs[part])
         premult[part], alpha[part] = result.premultiplied, result.alpha
+        first[part], last[part] = result.first_t, result.last_t
     premult = premult.reshape(height, s, width, s, 3).mean(axis=(1, 3))
     alpha = alpha.reshape(height, s, width, s).mean(axis=(1, 3))
     straight = np.where(alpha[..., None] > 0.0, premult / np.maximum(alpha[..., None], 1e-12), 0.0)
-    return np.concatenate([np.clip(straight, 0.0, 1.0), alpha[..., None]], axis=-1).astype(np.float32)
+    rgba = np.concatenate([np.clip(straight, 0.0, 1.0), alpha[..., None]], axis=-1).astype(np.float32)
+    if not with_depth_bounds:
+        return rgba
+    hit = np.isfinite(first)
+    if not hit.any():
+        return rgba, None
+    depth_per_t = dirs @ -np.asarray(c2w)[:3, 2]  # unit dirs: depth gained per unit of t
+    return rgba, (float((first * depth_per_t)[hit].min()), float((last * depth_per_t)[hit].max()))
 
 
 def near_far(aabb: np.ndarray, camera_positions: np.ndarray) -> tuple[float, float]:
