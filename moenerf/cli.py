@@ -398,7 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     fmt = {"formatter_class": _HelpFormatter}
 
     s = sub.add_parser("simulate", help="write a simulated scene as a dataset folder (Blender, NSVF or LLFF)", **fmt)
-    s.add_argument("scene", help="a built-in scene name (diffuse, glossy, translucent) or a scene YAML path")
+    s.add_argument("scene", help="a built-in scene name (diffuse, glossy, translucent; forward, a forward-facing one for --format llff) or a scene YAML path")
     s.add_argument("--out", required=True, help="the dataset folder to write")
     s.add_argument("--num-train", type=_int_at_least(0), help="training views (default: the scene's)")
     s.add_argument("--num-val", type=_int_at_least(0), help="validation views (default: the scene's)")
@@ -406,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resolution", type=_int_at_least(1), help="image width and height in pixels (default: the scene's)")
     s.add_argument("--supersample", type=_int_at_least(1), help="sub-pixel rays per axis for anti-aliasing (default: the scene's)")
     s.add_argument("--format", default="blender", choices=["blender", "nsvf", "llff"],
-                   help="dataset format to write (llff: a forward-facing rig)")
+                   help="dataset format to write (llff: a forward-facing rig of num-train + num-val + num-test views, which the loader splits)")
     s.set_defaults(func=cmd_simulate)
 
     def common(q):
