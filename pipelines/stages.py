@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import json
 import random
 import time
@@ -207,6 +208,16 @@ def _finish_outputs(spec: StageSpec, result: dict[str, Any], store: StageCache, 
 
 
 # ---- helpers of the real stages ------------------------------------------------------------------------------
+def stage_seed(spec: StageSpec) -> int:
+    """The seed of a stage's initialisation: a hash of its name and its config (which holds the
+    pipeline's ``seed``), not of its cache key.  The key also holds the code version and the
+    upstream keys, so seeding from it re-drew every model's initialisation at every source edit,
+    and a before/after comparison of a change measured seed noise; now the same config starts
+    from the same weights whatever the code version."""
+    text = json.dumps({"stage": spec.name, "config": spec.config}, sort_keys=True, default=str)
+    return int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)
+
+
 def _prepare(ctx: StageContext) -> None:
     """Per-stage process state: thread count and seeds (no leak from the previous job)."""
     import numpy as np
@@ -215,7 +226,7 @@ def _prepare(ctx: StageContext) -> None:
     threads = int(ctx.spec.runtime.get("threads") or 0)
     if threads > 0:
         torch.set_num_threads(threads)
-    seed = int(ctx.spec.key[:8], 16)
+    seed = stage_seed(ctx.spec)
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)

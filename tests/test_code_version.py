@@ -106,3 +106,22 @@ def test_the_version_is_the_package_version_plus_the_hash(monkeypatch, fresh):
     assert cv.code_version() == f"{moenerf.__version__}+{cv.stage_code_hash()}"
     monkeypatch.setenv("MOENERF_CODE_VERSION", "pinned")
     assert cv.code_version() == "pinned"
+
+
+def test_an_edit_changes_the_keys_but_not_the_seeds(fresh, monkeypatch):
+    """Seeds come from a stage's name and config, not its key: a source edit re-runs every stage
+    (new keys) but starts each from the same initialisation, so a before/after comparison of the
+    edit is not seed noise; the pipeline's ``seed`` still changes them."""
+    from pipelines.stages import stage_seed
+
+    cfg = compose_config(["experiment=tiny"])
+    before = build_plan(cfg).stages
+    cv._cached_stage_code_hash.cache_clear()
+    _edit(monkeypatch, "moenerf.train")
+    after = build_plan(cfg).stages
+    assert [s.key for s in before] != [s.key for s in after]
+    assert [stage_seed(s) for s in before] == [stage_seed(s) for s in after]
+    other = build_plan(compose_config(["experiment=tiny", "seed=1"])).stages
+    trained = [i for i, s in enumerate(before) if s.kind == "pretrain"]
+    assert trained and all(stage_seed(before[i]) != stage_seed(other[i]) for i in trained)
+    assert len({stage_seed(before[i]) for i in trained}) == len(trained)  # experts start apart
