@@ -112,8 +112,15 @@ def _expert_kwargs(args) -> dict[str, Any]:
     when the field is built)."""
     from moenerf.fields import expert_options
 
+    from moenerf.config import ConfigError, check_aabb
+
     known = expert_options(args.expert)  # raises for an unknown family
-    kwargs = _parse_sets(args.set, "--set", [k for k in known if k != "aabb"])
+    kwargs = _parse_sets(args.set, "--set", list(known))
+    if "aabb" in kwargs:  # the scene box: checked here, applied by moenerf.scenebox.scene_box
+        try:
+            kwargs["aabb"] = check_aabb("aabb", kwargs["aabb"])
+        except ConfigError as exc:
+            raise CLIError("--set aabb", exc.reason) from None
     return kwargs
 
 
@@ -198,6 +205,8 @@ def _prepare_fit(args):
         scene = _load_scene(args.data, args.background, args.downscale, args.mixed_images, args.format,
                             False if args.no_ndc else None)
         field, what = _build_moe(args, scene, moe_cfg)
+        what["box"] = {"mode": "experts", "source": "the experts' shared box", "aabb": field.aabb.tolist(),
+                       "data_aabb": scene.aabb.tolist()}
     else:
         for flag, value in (("--moe-set", args.moe_set), ("--top-k", args.top_k), ("--lambda-aux", args.lambda_aux),
                             ("--ensemble", args.ensemble or None)):
@@ -207,13 +216,18 @@ def _prepare_fit(args):
         scene = _load_scene(args.data, args.background, args.downscale, args.mixed_images, args.format,
                             False if args.no_ndc else None)
         from moenerf.fields import build_field
+        from moenerf.scenebox import scene_box
 
+        # the box the expert's grid is allocated over: --set aabb, else found as --train-set box says
+        box, box_record = scene_box(scene, train_cfg, kwargs.get("aabb"))
+        if "aabb" in kwargs:
+            box_record["source"] = "--set aabb"
         try:
-            field = build_field(args.expert, aabb=scene.aabb.tolist(), **kwargs)
+            field = build_field(args.expert, **{**kwargs, "aabb": box.tolist()})
         except ValueError as exc:  # the family's own checks name the argument: "num_voxels: must be ..."
             name, sep, reason = str(exc).splitlines()[0].partition(": ")
             raise (CLIError(f"--set {name}", reason) if sep and name in kwargs else CLIError("--set", str(exc).splitlines()[0])) from None
-        what = {"expert": args.expert, "expert_kwargs": kwargs}
+        what = {"expert": args.expert, "expert_kwargs": kwargs, "box": box_record}
     return scene, field.to(args.device), what, train_cfg, eval_cfg
 
 
@@ -239,8 +253,8 @@ def cmd_fit(args) -> int:
     save_checkpoint(out / FIELD_CHECKPOINT, result.field, train_step=result.final_step, occupancy=occupancy)
     training = {"start_step": result.start_step, "steps_run": result.steps_run, "final_step": result.final_step,
                 "train_seconds": result.total_seconds, "skipped_steps": result.skipped_steps, "history": result.history}
-    results = evaluate_field(result.field, scene, eval_cfg, out, extra={"config": run_config, "training": training},
-                             occupancy=occupancy)
+    results = evaluate_field(result.field, scene, eval_cfg, out,
+                             extra={"config": run_config, "training": training, "box": what.get("box")}, occupancy=occupancy)
     print(format_table([summary_row(results, args.moe and "moe" or args.expert)]))
     print(f"renders: {out / 'renders'}   results: {out / 'results.json'}")
     return 0
@@ -276,7 +290,8 @@ def cmd_evaluate(args) -> int:
     scene = _load_scene(args.data or run_config["data"], run_config["background"], run_config["downscale"],
                         run_config.get("mixed_images", "refuse"), run_config.get("format"), run_config.get("ndc"))
     previous = json.loads((run / "results.json").read_text()) if (run / "results.json").is_file() else {}
-    results = evaluate_field(field, scene, eval_cfg, run, extra={"config": run_config, "training": previous.get("training")},
+    results = evaluate_field(field, scene, eval_cfg, run, extra={"config": run_config, "training": previous.get("training"),
+                                                                         "box": previous.get("box", run_config.get("box"))},
                              occupancy=extra.get("occupancy"))
     print(format_table([summary_row(results, field.family)]))
     return 0
@@ -384,6 +399,7 @@ def help_set(family: str) -> str:
 
     lines = [f"--set KEY=VALUE: constructor arguments of the {family!r} expert family"]
     lines += [f"  {k} = {_shown(v)}" for k, v in expert_options(family).items() if k != "aabb"]
+    lines.append("  aabb = the scene box [[xmin, ymin, zmin], [xmax, ymax, zmax]]    (default: found as --train-set box says)")
     for option, cls in (("--train-set", TrainConfig), ("--eval-set", EvalConfig), ("--moe-set", MoEConfig)):
         lines.append(f"{option} KEY=VALUE: fields of {cls.__name__}")
         for f in dataclasses.fields(cls):

@@ -33,6 +33,9 @@ MOE_WEIGHT_SCHEMES = ("paper", "authors", "uniform")
 MOE_NORMALIZERS = ("batch", "k_batch")
 MOE_COMBINE_MODES = ("density", "alpha")
 EVAL_SPLITS = ("train", "val", "test")
+# how a field's scene box is found (moenerf.scenebox): the training views' visual hull, the
+# data folder's own box, or the cube around what the training cameras frame
+BOX_MODES = ("carve", "data", "cube")
 
 
 class ConfigError(ValueError):
@@ -160,6 +163,22 @@ def from_mapping(cls: type, values: Mapping[str, Any] | None, what: str) -> Any:
     return cls(**{k: v for k, v in values.items() if v is not None})
 
 
+def check_aabb(name: str, value: Any) -> list[list[float]]:
+    """A scene box ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]`` (or 6 numbers) of finite numbers
+    with max > min, as nested lists; :class:`ConfigError` naming ``name`` otherwise."""
+    flat = _plain(value)
+    if isinstance(flat, list) and len(flat) == 2 and all(isinstance(c, list) for c in flat):
+        flat = [*flat[0], *flat[1]]
+    ok = (isinstance(flat, list) and len(flat) == 6
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in flat))
+    if not ok:
+        raise ConfigError(name, f"must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] of finite numbers, got {value!r}")
+    lo, hi = [float(v) for v in flat[:3]], [float(v) for v in flat[3:]]
+    if not all(b > a for a, b in zip(lo, hi)):
+        raise ConfigError(name, f"the max corner must exceed the min corner on every axis, got {[lo, hi]}")
+    return [lo, hi]
+
+
 def _plain(value: Any) -> Any:
     """Nested mappings / sequences (e.g. OmegaConf's) as plain dicts and lists."""
     if isinstance(value, Mapping):
@@ -198,6 +217,12 @@ class TrainConfig:
     jitter: bool = option(True, doc="jitter the first sample of each ray")
     carve: bool = option(True, doc="carve the empty-space grid from the training views' alpha")
     carve_threshold: float = option(0.02, ge=0, le=1, doc="alpha at or below which a pixel carves space")
+    box: str = option("carve", choices=BOX_MODES,
+                      doc="the scene box an expert is built over: the training views' visual hull (carve), "
+                          "the data folder's box (data) or the training cameras' cube (cube)")
+    box_padding: float = option(0.05, ge=0, doc="carve: fraction of each axis' hull extent added on each side")
+    box_resolution: int = option(64, ge=8, doc="carve: voxels per axis of the carving grid over the data box")
+    aabb: Optional[list] = option(None, doc="the scene box [[xmin, ymin, zmin], [xmax, ymax, zmax]] (overrides box)")
     opacity_entropy_weight: float = option(1e-3, ge=0, doc="weight of the ray-opacity entropy loss")
     checkpoint_every: int = option(1000, ge=0, doc="steps between resumable checkpoints (0: none by step count)")
     checkpoint_seconds: float = option(60.0, ge=0, doc="training seconds between resumable checkpoints (0: none by time)")
@@ -211,6 +236,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.aabb is not None:
+            object.__setattr__(self, "aabb", check_aabb("aabb", self.aabb))
 
 
 @dataclass
@@ -297,5 +324,5 @@ class MoEConfig:
 
 CORE_CONFIGS: dict[str, type] = {"train": TrainConfig, "eval": EvalConfig, "moe": MoEConfig}
 
-__all__ = ["ConfigError", "TrainConfig", "EvalConfig", "MoEConfig", "CORE_CONFIGS", "option", "describe", "check_value",
+__all__ = ["BOX_MODES", "check_aabb", "ConfigError", "TrainConfig", "EvalConfig", "MoEConfig", "CORE_CONFIGS", "option", "describe", "check_value",
            "check_fields", "from_mapping", "field_type"]

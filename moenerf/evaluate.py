@@ -133,7 +133,7 @@ def evaluate_field(
         "scene": {"name": scene.name, "split": cfg.split, "num_images": n_views, "height": H, "width": W,
                   "background": list(scene.background), "near": scene.near, "far": scene.far,
                   "aabb": scene.aabb.tolist(), "images": scene.meta.get("images")},
-        "field": {"family": field.family, "resolution": field.resolution(), "init_kwargs_keys": sorted(field.init_kwargs())},
+        "field": {"family": field.family, "aabb": field.aabb.tolist(), "resolution": field.resolution(), "init_kwargs_keys": sorted(field.init_kwargs())},
         "metrics": {
             "psnr": _stats([r["psnr"] for r in per_image]),
             "ssim": _stats([r["ssim"] for r in per_image]),

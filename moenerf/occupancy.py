@@ -51,11 +51,13 @@ class OccupancyGrid:
         return float(self.occupied.float().mean())
 
     @torch.no_grad()
-    def carve(self, c2w: Tensor, alphas: Tensor, focal: float, threshold: float = 0.02) -> float:
+    def carve(self, c2w: Tensor, alphas: Tensor, focal: float, threshold: float = 0.02, min_seen: float = 0.0) -> float:
         """Space carving from the training views' alpha: a voxel whose centre projects onto a
         background pixel (alpha <= threshold after a 3x3 max filter) of any view it falls in is
         empty.  Run once before training; later :meth:`update` calls keep carved voxels empty.
-        c2w: [N, 4, 4] OpenGL camera-to-world; alphas: [N, H, W].  Returns the occupied fraction."""
+        c2w: [N, 4, 4] OpenGL camera-to-world; alphas: [N, H, W].  ``min_seen``: a voxel inside fewer
+        than this fraction of the views is empty too (0: kept; for a box, not for training: content
+        cropped out of some views is seen by most).  Returns the occupied fraction."""
         n, h, w = alphas.shape
         cover = F.max_pool2d(alphas[:, None].float(), kernel_size=3, stride=1, padding=1)[:, 0] > threshold
         r = self.resolution
@@ -63,6 +65,7 @@ class OccupancyGrid:
         lo, hi = self.aabb[0].cpu(), self.aabb[1].cpu()
         centres = lo + torch.stack(torch.meshgrid(lin, lin, lin, indexing="ij"), dim=-1).reshape(-1, 3) * (hi - lo)
         keep = torch.ones(centres.shape[0], dtype=torch.bool)
+        seen = torch.zeros(centres.shape[0], dtype=torch.int32)
         w2c = torch.linalg.inv(c2w.double()).float()
         flat_cover = cover.reshape(n, -1)
         for i in range(n):  # one view at a time: memory stays O(voxels)
@@ -74,6 +77,9 @@ class OccupancyGrid:
             inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
             pix = v.long().clamp(0, h - 1) * w + u.long().clamp(0, w - 1)
             keep &= ~(inside & ~flat_cover[i][pix])
+            seen += inside
+        if min_seen > 0:
+            keep &= seen >= min_seen * n
         carved = keep.reshape(1, 1, r, r, r).float()
         carved = F.max_pool3d(carved, kernel_size=3, stride=1, padding=1)[0, 0] > 0  # dilate: stay conservative
         self.carved = carved.to(self.occupied.device)

@@ -60,11 +60,17 @@ def pretrain_stage(ctx: StageContext) -> dict[str, Any]:
     known = families()
     if cfg["family"] not in known:
         raise ValueError(f"unknown expert family {cfg['family']!r}; known: {', '.join(sorted(known))}")
+    from moenerf.scenebox import scene_box
+
+    train_cfg = _train_config(cfg["train"], ctx)
+    # every expert finds the same box (same scene, same train.pretrain box settings): the mixture needs one
+    box, box_record = scene_box(scene, train_cfg)
     # the box goes in before scaling: a family may size itself from it (TensoRF's parameter count)
-    kwargs = known[cfg["family"]].scale_capacity({**cfg["kwargs"], "aabb": scene.aabb.tolist()}, float(cfg["capacity_factor"]))
+    kwargs = known[cfg["family"]].scale_capacity({**cfg["kwargs"], "aabb": box.tolist()}, float(cfg["capacity_factor"]))
     field = build_field(cfg["family"], **kwargs)
-    out = _train_and_save(ctx, field, scene, _train_config(cfg["train"], ctx))
+    out = _train_and_save(ctx, field, scene, train_cfg)
     out["kwargs"] = {k: v for k, v in kwargs.items() if k != "aabb"}
+    out["box"] = box_record
     return out
 
 

@@ -20,6 +20,7 @@ FIXTURE = Path(__file__).parent / "fixtures" / "handmade_blender"
 # dict-valued fields need a value their consumer accepts (gate / filter spec keys)
 DICT_EXAMPLES = {(MoEConfig, "gate"): {"hidden": 8}, (MoEConfig, "filter"): {"threshold": 0.001}}
 STR_EXAMPLES = {(EvalConfig, "lpips_weights"): "alexnet.pth"}
+LIST_EXAMPLES = {(TrainConfig, "aabb"): [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]}
 
 
 def _default(f: dataclasses.Field) -> Any:
@@ -42,6 +43,8 @@ def other_value(cls: type, f: dataclasses.Field) -> Any:
         value = DICT_EXAMPLES[(cls, f.name)]
     elif base is str:
         value = STR_EXAMPLES[(cls, f.name)]
+    elif base is list:
+        value = LIST_EXAMPLES[(cls, f.name)]
     else:
         raise AssertionError(f"{cls.__name__}.{f.name}: no example value for type {base}")
     assert value != default

@@ -58,6 +58,11 @@ def _voxel_count(field: Field) -> int:
     return n
 
 
+# experts' boxes may differ by rounding (a box found in float32 and read back): this fraction of
+# the box's largest extent
+BOX_TOLERANCE = 1e-5
+
+
 class MoEField(Field):
     """A sparse mixture of expert fields: itself a :class:`Field` (see the module docstring).
 
@@ -86,7 +91,14 @@ class MoEField(Field):
         if not experts:
             raise ValueError("a mixture needs at least one expert")
         boxes = torch.stack([e.aabb.detach().float().cpu() for e in experts])
-        super().__init__(torch.stack([boxes[:, 0].amin(0), boxes[:, 1].amax(0)]))
+        # one box for every expert and the gate (moenerf.scenebox): the gate's and the filter's grids
+        # are laid over it, and an expert over another box would spend its voxels elsewhere
+        spread = float((boxes - boxes[0]).abs().max())
+        if spread > BOX_TOLERANCE * float((boxes[0, 1] - boxes[0, 0]).max()):
+            raise ValueError(f"the experts' scene boxes differ (by up to {spread:.3g}): "
+                             f"{', '.join(str([[round(v, 4) for v in c] for c in b.tolist()]) for b in boxes)}; "
+                             "train every expert with the same box (the same data and box settings)")
+        super().__init__(boxes[0])
         self.aabb = self.aabb.to(experts[0].aabb.device)
         counts = [_voxel_count(e) for e in experts]
         if any(b < a for a, b in zip(counts, counts[1:])):

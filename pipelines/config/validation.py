@@ -60,7 +60,7 @@ def validate(cfg: dict) -> dict:
         raise ConfigValidationError("expert.capacity_factors", f"must be positive and increasing, got {factors}")
     expert["capacity_factors"] = factors
     if "aabb" in expert["kwargs"]:
-        raise ConfigValidationError("expert.kwargs.aabb", "the scene box comes from the scene; do not set it")
+        raise ConfigValidationError("expert.kwargs.aabb", "the scene box is set by train.pretrain.aabb (or found as train.pretrain.box says)")
 
     if cfg["data"]["background"] not in ("white", "black"):
         raise ConfigValidationError("data.background", f"must be white or black, got {cfg['data']['background']!r}")
