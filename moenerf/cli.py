@@ -414,7 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
     fmt = {"formatter_class": _HelpFormatter}
 
     s = sub.add_parser("simulate", help="write a simulated scene as a dataset folder (Blender, NSVF or LLFF)", **fmt)
-    s.add_argument("scene", help="a built-in scene name (diffuse, glossy, translucent) or a scene YAML path")
+    s.add_argument("scene", help="a built-in scene name (diffuse, glossy, tabletop, translucent) or a scene YAML path")
     s.add_argument("--out", required=True, help="the dataset folder to write")
     s.add_argument("--num-train", type=_int_at_least(0), help="training views (default: the scene's)")
     s.add_argument("--num-val", type=_int_at_least(0), help="validation views (default: the scene's)")

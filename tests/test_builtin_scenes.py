@@ -10,7 +10,7 @@ import yaml
 from moenerf import registry
 from moenerf.data.simulate import builtin_scenes, load_spec, scene_dirs
 
-BUILTIN = {"diffuse", "glossy", "translucent"}
+BUILTIN = {"diffuse", "glossy", "tabletop", "translucent"}
 REPO_CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
@@ -39,7 +39,7 @@ def test_the_simulator_finds_the_packaged_specs_and_no_repository_folder(monkeyp
 def test_unknown_builtin_scene_is_named():
     import pytest
 
-    with pytest.raises(ValueError, match="unknown built-in scene 'nope'; built-in: diffuse, glossy, translucent"):
+    with pytest.raises(ValueError, match="unknown built-in scene 'nope'; built-in: diffuse, glossy, tabletop, translucent"):
         registry.builtin_scene_doc("nope")
 
 

@@ -35,7 +35,7 @@ template: |
     moe.lambda_aux=1e-3        weight of the resolution-weighted load-balancing loss (Eq. 10-13)
     moe.gate.resolution=...    the gate's grid resolution
     expert=dense|hash|tensorf  the expert family (expert.kwargs: the smallest expert's arguments)
-    scene=diffuse|glossy|translucent   a built-in simulated scene, or
+    scene=diffuse|glossy|tabletop|translucent a built-in simulated scene, or
     scene=folder scene.path=DIR        a NeRF Blender-format dataset folder
     seed=0                     the run's seed; -m seed=0,1,2 runs one job per seed
     train.pretrain.steps / train.finetune.steps   iterations per stage
