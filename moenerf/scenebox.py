@@ -10,8 +10,10 @@ the first alpha-mask update):
 ``carve`` (the default)
     the visual hull of the training views' alpha: the space carving of
     :meth:`moenerf.occupancy.OccupancyGrid.carve` over the data box, at ``box_resolution`` voxels
-    per axis; the box around the voxels it keeps (already dilated by one voxel), padded on each
-    side by ``box_padding`` times that axis' extent, clipped to the data box.  A scene with no
+    per axis (voxels inside fewer than :data:`MIN_SEEN` of the views dropped too); the box around
+    where the foreground rays first enter that hull (:func:`visible_hull_points`: the hull alone
+    is loose where no camera looks from), one voxel more, padded on each side by ``box_padding``
+    times that axis' extent, clipped to the data box.  A scene with no
     background pixel to carve from (LLFF, opaque images) or NDC rays keeps the data box; the
     record says why.
 ``data``
