@@ -9,6 +9,7 @@ evaluation protocol, the FLOP and parameter conventions, the config and timings.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import platform
@@ -95,12 +96,16 @@ def evaluate_field(
     render_seconds = 0.0
     total_samples = 0
     H, W = split.height, split.width
+    observer = field.evaluation_observer()  # a mixture records the grid entries read, for its pruned ||w||_0
+    views: list[tuple[torch.Tensor, torch.Tensor, dict[str, Any]]] = []
     for i in range(n_views):
         o, d = origins_all[i].to(device), dirs_all[i].to(device)
+        observed = observer.seconds if observer is not None else 0.0
         t0 = time.perf_counter()
-        with meter, torch.no_grad():
+        with meter, torch.no_grad(), (observer if observer is not None else contextlib.nullcontext()):
             out = render_image(field, o, d, settings, occupancy, cfg.chunk)
-        render_seconds += time.perf_counter() - t0
+        render_seconds += time.perf_counter() - t0 - ((observer.seconds - observed) if observer is not None else 0.0)
+        views.append((o, d, {k: out[k] for k in ("rgb", "opacity", "depth")}))
         total_samples += out["num_samples"]
         if not bool(torch.isfinite(out["rgb"]).all()):
             bad = int((~torch.isfinite(out["rgb"]).all(dim=-1)).sum())
@@ -126,7 +131,7 @@ def evaluate_field(
     flops = meter.summary()
     # what the field adds on its own (a mixture: routing shares, pruned ||w||_0): Field.extra_results
     rays = (origins_all[:n_views].reshape(-1, 3).to(device), dirs_all[:n_views].reshape(-1, 3).to(device))
-    field_extra = field.extra_results(rays, settings, occupancy, cfg.chunk)
+    field_extra = field.extra_results(rays, settings, occupancy, cfg.chunk, views=views)
     results: dict[str, Any] = {
         "moenerf_version": moenerf.__version__,
         "evaluated_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

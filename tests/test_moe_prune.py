@@ -139,3 +139,66 @@ def test_a_missed_read_is_caught_and_rolled_back(monkeypatch):
     report = prune_unread(moe, (o, d), st)
     assert report["verified"] is False and report["nonzero_after"] == report["nonzero_before"]
     assert all(torch.equal(v, state[k]) for k, v in moe.state_dict().items())  # a rollback restores the copy
+
+
+def _reads_by_brute_force(shape, xn):
+    """Every candidate vertex {a, a+1, b} per axis of every point, as the marking reads them."""
+    from moenerf.moe.prune import READ_TOLERANCE
+
+    read = torch.zeros(shape, dtype=torch.bool)
+    n = torch.tensor(shape)
+    for p in xn[torch.isfinite(xn).all(dim=-1)]:
+        u = (p.double() + 1.0) * 0.5 * (n - 1).double()
+        a = torch.floor(u - READ_TOLERANCE).long()
+        b = torch.floor(u + READ_TOLERANCE).long() + 1
+        axes = [sorted({int(a[i]), int(a[i]) + 1, int(b[i])}) for i in range(3)]
+        for x in axes[0]:
+            for y in axes[1]:
+                for z in axes[2]:
+                    if 0 <= x < shape[0] and 0 <= y < shape[1] and 0 <= z < shape[2]:
+                        read[x, y, z] = True
+    return read
+
+
+def test_marking_equals_every_candidate_vertex_near_faces_edges_and_outside():
+    shape = (6, 7, 5)
+    grid = DenseGrid(1, shape)
+    g = torch.Generator().manual_seed(3)
+    xn = torch.rand(300, 3, generator=g) * 2.4 - 1.2  # some outside the box
+    # points on and within the tolerance of vertex planes (3 vertices on that axis), and on the box's faces
+    n = torch.tensor(shape, dtype=torch.float32)
+    on_plane = torch.randint(0, 7, (200, 3), generator=g).float().minimum(n - 1) / (n - 1) * 2 - 1
+    on_plane += (torch.rand(200, 3, generator=g) - 0.5) * 2e-4
+    xn = torch.cat([xn, on_plane, torch.tensor([[float("nan"), 0.0, 0.0], [-1.0, 1.0, -1.0]])])
+    reads = DenseGridReads(grid)
+    reads.mark(xn[:250])
+    reads.mark(xn[250:])  # marks accumulate
+    assert torch.equal(reads.read, _reads_by_brute_force(shape, xn))
+
+
+def test_pruning_from_recorded_view_renders_equals_pruning_by_its_own_render():
+    import copy
+
+    from moenerf.moe.prune import ReadRecorder, prune_recorded
+
+    moe = build_moe(dense_experts(), MoEConfig(top_k=2, gate={"resolution": 8})).eval()
+    st = settings(moe.filter_step)
+    o, d = rays(300)
+    twin = copy.deepcopy(moe)
+    recorder = ReadRecorder(moe)
+    with torch.no_grad(), recorder:  # two "views", rendered one by one as the evaluator does
+        views = [(o[s], d[s], render_image(moe, o[s], d[s], st)) for s in (slice(0, 120), slice(120, 300))]
+    assert recorder.seconds > 0
+    reads = recorder.moved_to(twin)
+
+    def again():
+        return [render_image(twin, vo, vd, st) for vo, vd, _ in views]
+
+    recorded = prune_recorded(twin, reads, [out for _, _, out in views], again, o.shape[0])
+    own = prune_unread(moe, (o, d), st)
+    assert recorded["verified"] is True and own["verified"] is True
+    assert recorded["nonzero_after"] == own["nonzero_after"] < recorded["nonzero_before"]
+    assert recorded["grids"] == own["grids"]
+    # the pruned copy renders the views as the evaluator saw them
+    for (vo, vd, out), new in zip(views, again()):
+        assert torch.equal(out["rgb"], new["rgb"])

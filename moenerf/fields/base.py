@@ -99,10 +99,17 @@ class Field(nn.Module):
     def begin_evaluation(self) -> None:
         """Called before the evaluator renders the views it measures (reset per-evaluation counters)."""
 
+    def evaluation_observer(self) -> Any:
+        """A context manager the evaluator enters around each render of the views it measures
+        (and only those), with a ``seconds`` attribute: the time it took of those renders, which
+        the render timings leave out; or None (the default) for nothing to observe."""
+        return None
+
     def extra_results(self, rays: tuple[Tensor, Tensor], settings: "RenderSettings", occupancy: Any,
-                      chunk: int) -> dict[str, Any]:
+                      chunk: int, views: list | None = None) -> dict[str, Any]:
         """Sections for results.json after the evaluator rendered ``rays`` (origins, directions:
-        [R, 3] each) with ``settings`` and ``occupancy``.  Each key becomes a top-level section,
+        [R, 3] each) with ``settings`` and ``occupancy``; ``views``: the same renders view by view,
+        (origins, dirs, ``render_image`` output) each, made under :meth:`evaluation_observer`.  Each key becomes a top-level section,
         except ``metrics``, whose entries join the metrics.  A ``metrics["point_shares"]``
         mapping (sub-model name -> share of the points it evaluated) is what the report plots.
         None by default."""

@@ -48,7 +48,7 @@ from moenerf.moe.gate import auto_gate_hidden, auto_gate_resolution, build_gate
 from moenerf.moe.losses import load_balance_loss, resolution_weights
 from moenerf.moe.router import Combiner, dispatch, top_k
 from moenerf.occupancy import OccupancyGrid
-from moenerf.render import RenderSettings, alpha_from_density, step_from_voxels
+from moenerf.render import RenderSettings, alpha_from_density, render_image, step_from_voxels
 
 
 def _voxel_count(field: Field) -> int:
@@ -351,16 +351,39 @@ class MoEField(Field):
     # ---- the evaluator's hooks -------------------------------------------------------------------
     def begin_evaluation(self) -> None:
         self.reset_routing_stats()
+        self._evaluation_reads = None
 
-    def extra_results(self, rays, settings, occupancy, chunk: int) -> dict[str, Any]:
+    def evaluation_observer(self):
+        """Records the grid entries the evaluator's renders read (:class:`~moenerf.moe.prune.ReadRecorder`),
+        so that :meth:`extra_results` prunes without rendering the views once more to find them."""
+        from moenerf.moe.prune import ReadRecorder
+
+        if getattr(self, "_evaluation_reads", None) is None:
+            self._evaluation_reads = ReadRecorder(self)
+        return self._evaluation_reads
+
+    def extra_results(self, rays, settings, occupancy, chunk: int, views=None) -> dict[str, Any]:
         """Routing over the evaluated views, and ||w||_0 after pruning the grid entries no routed
-        point of those rays reads (on a copy: pruning is in place)."""
+        point of those rays reads (on a copy: pruning is in place).  ``views``: the evaluator's
+        per-view (origins, dirs, render_image output), rendered under :meth:`evaluation_observer`:
+        their reads are what pruning keeps, and the pruned copy must render each view identically."""
         import copy
 
-        from moenerf.moe.prune import prune_unread
+        from moenerf.moe.prune import prune_recorded, prune_unread
 
         routing = self.routing_stats()
-        pruned = prune_unread(copy.deepcopy(self), rays, settings, occupancy=occupancy, chunk=chunk)
+        recorder = getattr(self, "_evaluation_reads", None)
+        self._evaluation_reads = None  # not copied along, not kept past this evaluation
+        twin = copy.deepcopy(self)
+        if views is not None and recorder is not None and recorder.used:
+            reads = recorder.moved_to(twin)
+
+            def render_again():
+                return [render_image(twin, o, d, settings, occupancy, chunk) for o, d, _ in views]
+
+            pruned = prune_recorded(twin, reads, [out for _, _, out in views], render_again, rays[0].shape[0])
+        else:
+            pruned = prune_unread(twin, rays, settings, occupancy=occupancy, chunk=chunk)
         shares = {f"expert{i}": s for i, s in enumerate(routing["share_per_expert"])}
         return {"moe": {"routing": routing, "pruning": pruned},
                 "metrics": {"nonzero_parameters_reachable": pruned["nonzero_after"], "point_shares": shares}}

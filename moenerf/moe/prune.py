@@ -35,6 +35,7 @@ pruning leaves intact, so a rebuilt grid is the same).  Pruning is in place: pru
 
 from __future__ import annotations
 
+import time
 from typing import Any, Callable
 
 import torch
@@ -52,11 +53,40 @@ _MARK_CHUNK = 1 << 16
 
 
 class DenseGridReads:
-    """Which vertices of a DenseGrid were read by trilinear lookups (hooked on its forward)."""
+    """Which vertices of a DenseGrid were read by trilinear lookups (hooked on its forward).
+
+    A lookup reads, along each axis, the vertices from ``a = floor(u - tol)`` to
+    ``b = floor(u + tol) + 1`` that lie in the grid (b is a + 1, or a + 2 within ``tol`` of a
+    cell face), i.e. a box of 1 to 3 vertices per axis.  :meth:`mark` records only each box's
+    first vertex, in one of 27 grids by the box's shape (1, 2 or 3 vertices per axis): one
+    write per point instead of 27.  :attr:`read` spreads the boxes out when it is read."""
 
     def __init__(self, grid: DenseGrid) -> None:
         self.grid = grid
-        self.read = torch.zeros(grid.shape, dtype=torch.bool, device=grid.grid.device)
+        self._read = torch.zeros(grid.shape, dtype=torch.bool, device=grid.grid.device)
+        self._starts: Tensor | None = None  # [27, *shape]: box starts by box shape, not yet spread
+        self.seconds = 0.0  # time spent marking
+
+    @property
+    def read(self) -> Tensor:
+        if self._starts is not None:
+            nx, ny, nz = self.grid.shape
+            for pattern in range(27):
+                starts = self._starts[pattern]
+                if not bool(starts.any()):
+                    continue
+                sx, sy, sz = pattern // 9, (pattern // 3) % 3, pattern % 3
+                for ox in range(sx + 1):
+                    for oy in range(sy + 1):
+                        for oz in range(sz + 1):
+                            self._read[ox:, oy:, oz:] |= starts[: nx - ox, : ny - oy, : nz - oz]
+            self._starts = None
+        return self._read
+
+    @read.setter
+    def read(self, value: Tensor) -> None:
+        _ = self.read  # spread what is pending before it is replaced
+        self._read = value
 
     def install(self) -> Callable[[], None]:
         handle = self.grid.register_forward_pre_hook(lambda mod, args: self.mark(args[0]))
@@ -65,29 +95,34 @@ class DenseGridReads:
     @torch.no_grad()
     def mark(self, xn: Tensor) -> None:
         """xn: [P, 3] in [-1, 1]: x indexes the grid's first spatial axis (DenseGrid's layout)."""
+        t0 = time.perf_counter()
         xn = xn.detach().reshape(-1, 3)
         xn = xn[torch.isfinite(xn).all(dim=-1)]
-        shape = torch.tensor(self.grid.shape, device=xn.device)
-        strides = torch.tensor([self.grid.shape[1] * self.grid.shape[2], self.grid.shape[2], 1], device=xn.device)
-        flat = self.read.view(-1)
-        for s in range(0, xn.shape[0], _MARK_CHUNK):
-            u = (xn[s : s + _MARK_CHUNK].double() + 1.0) * 0.5 * (shape - 1).double()  # align_corners=True
-            a = torch.floor(u - READ_TOLERANCE).long()
-            b = torch.floor(u + READ_TOLERANCE).long() + 1
-            candidates = torch.stack([a, a + 1, b], dim=-1)  # [P, 3 axes, 3 candidates]
-            cx, cy, cz = candidates[:, 0, :, None, None], candidates[:, 1, None, :, None], candidates[:, 2, None, None, :]
-            cx, cy, cz = torch.broadcast_tensors(cx, cy, cz)
-            idx = torch.stack([cx, cy, cz], dim=-1).reshape(-1, 3)
-            valid = ((idx >= 0) & (idx < shape)).all(dim=-1)
-            flat[(idx[valid] * strides).sum(dim=-1)] = True
+        if xn.shape[0]:
+            shape = torch.tensor(self.grid.shape, device=xn.device)
+            strides = torch.tensor([self.grid.shape[1] * self.grid.shape[2], self.grid.shape[2], 1], device=xn.device)
+            if self._starts is None:
+                self._starts = torch.zeros((27, *self.grid.shape), dtype=torch.bool, device=self._read.device)
+            flat = self._starts.view(-1)
+            cells = self._read.numel()
+            for s in range(0, xn.shape[0], _MARK_CHUNK):
+                u = (xn[s : s + _MARK_CHUNK].double() + 1.0) * 0.5 * (shape - 1).double()  # align_corners=True
+                lo = torch.floor(u - READ_TOLERANCE).long().clamp(min=0)
+                hi = (torch.floor(u + READ_TOLERANCE).long() + 1).clamp(max=shape - 1)
+                inside = (lo <= hi).all(dim=-1)
+                lo, span = lo[inside], (hi - lo)[inside]  # span: 0, 1 or 2 more vertices per axis
+                pattern = (span[:, 0] * 3 + span[:, 1]) * 3 + span[:, 2]
+                flat[pattern * cells + (lo * strides).sum(dim=-1)] = True
+        self.seconds += time.perf_counter() - t0
 
     def absorb(self, other: "DenseGridReads") -> None:
         self.read |= other.read
 
     @torch.no_grad()
     def prune(self) -> dict[str, int]:
-        self.grid.grid.data[:, :, ~self.read] = 0
-        return {"entries": int(self.read.numel()), "read_entries": int(self.read.sum()), "channels": self.grid.channels}
+        read = self.read
+        self.grid.grid.data[:, :, ~read] = 0
+        return {"entries": int(read.numel()), "read_entries": int(read.sum()), "channels": self.grid.channels}
 
 
 class _RowReads:
@@ -99,6 +134,7 @@ class _RowReads:
     def __init__(self, encoding: nn.Module) -> None:
         self.encoding = encoding
         self.read = {name: torch.zeros(getattr(encoding, name).shape[0], dtype=torch.bool) for name in self.tables}
+        self.seconds = 0.0  # time spent marking
 
     def _rows(self, stencil) -> dict[str, Tensor]:  # pragma: no cover - per encoding
         raise NotImplementedError
@@ -108,8 +144,10 @@ class _RowReads:
 
         def corners(xn):
             stencil = original(xn)
+            t0 = time.perf_counter()
             for name, rows in self._rows(stencil).items():
                 self.read[name][rows.reshape(-1).cpu()] = True
+            self.seconds += time.perf_counter() - t0
             return stencil
 
         self.encoding.corners = corners  # an instance attribute shadows the method
@@ -180,6 +218,124 @@ def _rays_of(rays, splits: tuple[str, ...]) -> tuple[Tensor, Tensor]:
     raise TypeError(f"prune_unread needs a Scene or (origins, dirs), got {type(rays).__name__}")
 
 
+def _build_trackers(moe) -> tuple[dict[str, Any], dict[str, str]]:
+    """(module name -> read tracker, module name -> type of the modules kept whole)."""
+    skip = set()
+    if getattr(moe, "density_filter", None) is not None:
+        skip = {id(m) for m in moe.density_filter.modules()}
+    factories = _trackers()
+    trackers: dict[str, Any] = {}
+    not_pruned: dict[str, str] = {}
+    for name, module in moe.named_modules():
+        if id(module) in skip or module is moe:
+            continue
+        factory = next((f for t, f in factories.items() if isinstance(module, t)), None)
+        if factory is not None:
+            trackers[name] = factory(module)
+        elif not isinstance(module, _MLP_TYPES) and any(True for _ in module.parameters(recurse=False)):
+            not_pruned[name] = type(module).__name__
+    # parameters nested inside a tracked encoding are its own tables
+    not_pruned = {n: t for n, t in not_pruned.items() if not any(n.startswith(tn + ".") for tn in trackers)}
+    return trackers, not_pruned
+
+
+class ReadRecorder:
+    """Records which grid entries a mixture reads while active (a context manager around its
+    renders): the evaluator's own renders of the views it measures, so that pruning needs no
+    render of its own to find what was read.  ``seconds``: the time the marking took (what the
+    evaluator leaves out of its render timings)."""
+
+    def __init__(self, moe) -> None:
+        self.trackers, self.not_pruned = _build_trackers(moe)
+        self._removers: list[Callable[[], None]] = []
+        self.used = False
+
+    @property
+    def seconds(self) -> float:
+        return float(sum(t.seconds for t in self.trackers.values()))
+
+    def __enter__(self) -> "ReadRecorder":
+        self._removers = [t.install() for t in self.trackers.values()]
+        self.used = True
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for remove in self._removers:
+            remove()
+        self._removers = []
+
+    def moved_to(self, moe) -> "ReadRecorder":
+        """The same reads on another mixture with the same module names (a ``copy.deepcopy``)."""
+        other = ReadRecorder(moe)
+        if set(other.trackers) != set(self.trackers):
+            raise ValueError("moved_to: the mixture's grids differ from the recorded one's")
+        for name, tracker in self.trackers.items():
+            target = other.trackers[name]
+            if isinstance(tracker, DenseGridReads):
+                target.read = tracker.read.clone()
+            else:
+                target.read = {k: v.clone() for k, v in tracker.read.items()}
+        other.used = self.used
+        return other
+
+
+_OUTPUT_KEYS = ("rgb", "opacity", "depth")
+
+
+@torch.no_grad()
+def prune_recorded(
+    moe,
+    recorder: ReadRecorder,
+    reference: list[dict[str, Tensor]],
+    render_again: Callable[[], list[dict[str, Tensor]]] | None,
+    num_rays: int,
+) -> dict[str, Any]:
+    """Zero every grid entry of ``moe`` that ``recorder`` (recorded on ``moe``: see
+    :meth:`ReadRecorder.moved_to`) did not see read while ``reference`` was rendered, and
+    return the report of :func:`prune_unread`.  ``render_again()`` renders the same rays the
+    same way (a list of render_image outputs, as ``reference``): if any output moved, every
+    pruned tensor is restored and ``verified`` is False; None skips the check."""
+    trackers, not_pruned = recorder.trackers, recorder.not_pruned
+    for i, expert in enumerate(getattr(moe, "experts", [])):
+        for reader, source in FAMILY_SHARED_STENCILS.get(expert.family, ()):
+            r, src = trackers.get(f"experts.{i}.{reader}"), trackers.get(f"experts.{i}.{source}")
+            if r is not None and src is not None:
+                r.absorb(src)
+
+    before = count_nonzero(moe)
+    backup = {name: [p.detach().clone() for p in t_mod.parameters()] for name, t_mod in _tracked_modules(trackers).items()}
+    grids = {name: tracker.prune() for name, tracker in trackers.items()}
+    verified = None
+    if render_again is not None:
+        was_training = moe.training
+        moe.eval()
+        try:
+            again = render_again()
+        finally:
+            moe.train(was_training)
+        verified = len(again) == len(reference) and all(
+            torch.equal(ref[k], new[k]) for ref, new in zip(reference, again) for k in _OUTPUT_KEYS)
+        if not verified:
+            for name, module in _tracked_modules(trackers).items():
+                for p, saved in zip(module.parameters(), backup[name]):
+                    p.data.copy_(saved)
+    after = count_nonzero(moe)
+    return {
+        "rays": int(num_rays),
+        "nonzero_before": before["nonzero"],
+        "nonzero_after": after["nonzero"],
+        "total": after["total"],
+        "grids": grids,
+        "not_pruned": not_pruned,
+        "verified": verified,
+        "convention": (
+            "grid entries (dense vertices, VM plane/line rows, hash-table rows) not read by any routed point "
+            "of these rays are zeroed; MLPs and the density filter V_D are kept whole; modules listed in "
+            "not_pruned are kept whole"
+        ),
+    }
+
+
 @torch.no_grad()
 def prune_unread(
     moe,
@@ -205,64 +361,16 @@ def prune_unread(
         occupancy = OccupancyGrid(moe.aabb, occupancy_resolution)
         occupancy.update(moe.skip_density, settings.step_size, settings.skip_threshold)
 
-    skip = set()
-    if getattr(moe, "density_filter", None) is not None:
-        skip = {id(m) for m in moe.density_filter.modules()}
-    factories = _trackers()
-    trackers: dict[str, Any] = {}
-    not_pruned: dict[str, str] = {}
-    for name, module in moe.named_modules():
-        if id(module) in skip or module is moe:
-            continue
-        factory = next((f for t, f in factories.items() if isinstance(module, t)), None)
-        if factory is not None:
-            trackers[name] = factory(module)
-        elif not isinstance(module, _MLP_TYPES) and any(True for _ in module.parameters(recurse=False)):
-            not_pruned[name] = type(module).__name__
-    # parameters nested inside a tracked encoding are its own tables
-    not_pruned = {n: t for n, t in not_pruned.items() if not any(n.startswith(tn + ".") for tn in trackers)}
+    def render() -> list[dict[str, Tensor]]:
+        return [render_image(moe, origins, dirs, settings, occupancy, chunk)]
 
-    before = count_nonzero(moe)
-    removers = [t.install() for t in trackers.values()]
+    recorder = ReadRecorder(moe)
     try:
-        reference = render_image(moe, origins, dirs, settings, occupancy, chunk)
+        with recorder:
+            reference = render()
     finally:
-        for remove in removers:
-            remove()
         moe.train(was_training)
-    for i, expert in enumerate(getattr(moe, "experts", [])):
-        for reader, source in FAMILY_SHARED_STENCILS.get(expert.family, ()):
-            r, src = trackers.get(f"experts.{i}.{reader}"), trackers.get(f"experts.{i}.{source}")
-            if r is not None and src is not None:
-                r.absorb(src)
-
-    backup = {name: [p.detach().clone() for p in t_mod.parameters()] for name, t_mod in _tracked_modules(trackers).items()}
-    grids = {name: tracker.prune() for name, tracker in trackers.items()}
-    verified = None
-    if verify:
-        moe.eval()
-        again = render_image(moe, origins, dirs, settings, occupancy, chunk)
-        moe.train(was_training)
-        verified = all(torch.equal(reference[k], again[k]) for k in ("rgb", "opacity", "depth"))
-        if not verified:
-            for name, module in _tracked_modules(trackers).items():
-                for p, saved in zip(module.parameters(), backup[name]):
-                    p.data.copy_(saved)
-    after = count_nonzero(moe)
-    return {
-        "rays": int(origins.shape[0]),
-        "nonzero_before": before["nonzero"],
-        "nonzero_after": after["nonzero"],
-        "total": after["total"],
-        "grids": grids,
-        "not_pruned": not_pruned,
-        "verified": verified,
-        "convention": (
-            "grid entries (dense vertices, VM plane/line rows, hash-table rows) not read by any routed point "
-            "of these rays are zeroed; MLPs and the density filter V_D are kept whole; modules listed in "
-            "not_pruned are kept whole"
-        ),
-    }
+    return prune_recorded(moe, recorder, reference, render if verify else None, origins.shape[0])
 
 
 def _tracked_modules(trackers: dict[str, Any]) -> dict[str, nn.Module]:
