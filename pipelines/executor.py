@@ -15,8 +15,12 @@ from pipelines.graph import Plan
 # already started OpenMP threads can deadlock); tests that inject fake stages use "fork"
 MP_START_METHOD = "spawn"
 # which ready stage a free worker takes first: the long trainings that others wait for, the
-# highest expert (the slowest pretraining) first, the evaluations when nothing else is ready
-_PRIORITY = {"scene": 0, "pretrain": 1, "finetune": 2, "baseline": 2, "equal_time": 2, "restart": 3, "evaluate": 4, "report": 5}
+# highest expert (the slowest pretraining) first, the evaluations when nothing else is ready;
+# the baseline and the equal-time control (the critical path: expert M-1 -> baseline -> equal-time
+# lead -> [finetunes] -> equal-time) before the finetunes, and the costliest finetune (the ensemble,
+# the last in plan order) first
+_PRIORITY = {"scene": 0, "pretrain": 1, "baseline": 1, "equal_time": 1, "finetune": 2, "restart": 3, "evaluate": 4, "report": 5}
+_REVERSED = ("pretrain", "finetune")  # kinds taken in reverse plan order
 
 
 class _WorkerStageError(RuntimeError):
@@ -71,7 +75,7 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
         try:
             while pending or running:
                 ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),
-                               key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind == "pretrain" else order[s.name]))
+                               key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind in _REVERSED else order[s.name]))
                 for spec in ready[: jobs - len(running)]:
                     pending.remove(spec)
                     d = spec.to_dict()

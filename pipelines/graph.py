@@ -10,7 +10,9 @@ Stages of one pipeline (M experts, k values K)::
     finetune/ensemble              all experts jointly, G_i = 1/M
     baseline/extended              expert M-1 keeps training for finetune.steps more steps
     control/restart                expert M-1 through the finetune's optimizer and schedule (no gate)
-    control/equal_time             the baseline's run kept going to the mixtures' CPU seconds
+    control/equal_time_lead        the baseline's run kept going to the pretrainings' CPU seconds (a
+                                   lower bound of every mixture's), while the finetunes run
+    control/equal_time             the lead run kept going to the costliest mixture's CPU seconds
     evaluate/{model}               every model above (experts optional)
     report                         the table, the plots, the cost of each dB
 
@@ -41,6 +43,7 @@ SCENE, REPORT = "scene", "report"
 BASELINE = "baseline/extended"
 RESTART = "control/restart"
 EQUAL_TIME = "control/equal_time"
+EQUAL_TIME_LEAD = "control/equal_time_lead"
 
 
 @dataclass
@@ -234,10 +237,13 @@ def build_plan(cfg: dict[str, Any]) -> Plan:
     if "equal_time" in controls:
         moe_stages = [t for _, t, _ in trained]
         every = int(cfg.get("equal_time_eval_steps") or max(1, ft_steps // 2))
-        spec = add(EQUAL_TIME, "equal_time",
-                   {"train": pre_train, "load": load, "eval": _no_none({k: v for k, v in cfg["eval"].items() if k != "experts"}),
-                    "eval_every_steps": every, "base_steps": pre_steps + ft_steps},
-                   [SCENE, BASELINE, *experts, *moe_stages])
+        et_cfg = {"train": pre_train, "load": load, "eval": _no_none({k: v for k, v in cfg["eval"].items() if k != "experts"}),
+                  "eval_every_steps": every, "base_steps": pre_steps + ft_steps}
+        # one run in two stages: the lead needs no mixture (every mixture's CPU budget is at least
+        # the pretrainings' CPU seconds), so it trains while the finetunes do; the second stage
+        # continues it to the costliest mixture's budget (and changes key with every finetune)
+        add(EQUAL_TIME_LEAD, "equal_time", {**et_cfg, "lead": True}, [SCENE, BASELINE, *experts])
+        spec = add(EQUAL_TIME, "equal_time", et_cfg, [SCENE, BASELINE, EQUAL_TIME_LEAD, *experts, *moe_stages])
         control_rows.append(("equal_time", spec.name,
                              {"expert": M - 1, "capacity_factor": top_factor, "pretrain_steps": pre_steps,
                               "statement": f"expert{M - 1}'s baseline run kept training until its training CPU seconds "

@@ -148,6 +148,13 @@ def moe_cpu_budget(inputs: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return {"cpu_seconds": per[worst], "stage": worst, "per_mixture": per, "pretrain_cpu_seconds": pre_cpu}
 
 
+def pretrain_cpu_floor(inputs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The CPU seconds of every pretraining: what each mixture's budget (those plus its own
+    finetune) is at least, hence how far the equal-time run can train before any finetune ended."""
+    pre = sum(float(o.get("cpu_seconds") or 0.0) for o in inputs.values() if o.get("kind") == "pretrain")
+    return {"cpu_seconds": pre, "stage": None, "per_mixture": {}, "pretrain_cpu_seconds": pre, "lower_bound": True}
+
+
 @register_stage("equal_time")
 def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
     """The equal-time control: the baseline's run (expert M-1, optimizer state and all) keeps
@@ -155,7 +162,12 @@ def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
     (its pretraining + the baseline's extension + this stage's training) equal the most
     expensive mixture's (the pretraining of every expert + its finetune).  Every
     ``eval_every_steps`` it renders the validation views: the single-expert PSNR-vs-time curve.
-    Resumable: the curve so far is in ``curve.json`` next to the training checkpoint."""
+    Resumable: the curve so far is in ``curve.json`` next to the training checkpoint.
+
+    One run in two stages.  The lead (``config.lead``) needs no mixture: it trains to the
+    pretrainings' CPU seconds, which every mixture's budget exceeds, while the finetunes run.
+    The second stage copies the lead's training state and curve and continues to the budget;
+    the chunks join into one run (same per-step LR, optimizer state and sampler state)."""
     from moenerf.fields.checkpoint import load_checkpoint
     from moenerf.train import CHECKPOINT_NAME, TrainConfig
 
@@ -164,7 +176,8 @@ def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
     scene = _scene(ctx)
     baseline = ctx.inputs[_baseline_dep(ctx)]
     top = ctx.inputs[ctx.dep_of_kind("pretrain")[-1]]
-    budget = moe_cpu_budget(ctx.inputs)
+    budget = pretrain_cpu_floor(ctx.inputs) if cfg.get("lead") else moe_cpu_budget(ctx.inputs)
+    leads = ctx.dep_of_kind("equal_time")
     start_cpu = float(top.get("cpu_seconds") or 0.0) + float(baseline.get("cpu_seconds") or 0.0)
     start_wall = float(top["training"].get("train_seconds") or 0.0) + float(baseline["training"].get("train_seconds") or 0.0)
     base_steps = int(cfg["base_steps"])
@@ -175,15 +188,20 @@ def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
     curve_path = ctx.stage_dir / "curve.json"
     if not state.is_file() or not curve_path.is_file():
         tmp = state.with_suffix(".copy")
-        shutil.copyfile(ctx.file(_baseline_dep(ctx), "training_state"), tmp)
+        if leads:  # continue the lead run: its training state and its curve so far
+            shutil.copyfile(ctx.file(leads[0], "training_state"), tmp)
+            curve = json.loads(ctx.file(leads[0], "curve").read_text())
+        else:
+            shutil.copyfile(ctx.file(_baseline_dep(ctx), "training_state"), tmp)
+            field, saved = load_checkpoint(ctx.file(_baseline_dep(ctx), "checkpoint"))
+            step = int(baseline["training"]["final_step"])
+            val = validation_metrics(field, scene, cfg["eval"], saved.get("occupancy"))
+            curve = [{"step": step, "cpu_seconds": start_cpu, "wall_seconds": start_wall,
+                      "val_psnr": (val or {}).get("psnr", {}).get("mean")}]
         tmp.replace(state)
-        field, saved = load_checkpoint(ctx.file(_baseline_dep(ctx), "checkpoint"))
-        step = int(baseline["training"]["final_step"])
-        val = validation_metrics(field, scene, cfg["eval"], saved.get("occupancy"))
-        curve = [{"step": step, "cpu_seconds": start_cpu, "wall_seconds": start_wall,
-                  "val_psnr": (val or {}).get("psnr", {}).get("mean")}]
         _write_json(curve_path, curve)
     curve = json.loads(curve_path.read_text())
+    own_start = int(json.loads(ctx.file(leads[0], "curve").read_text())[-1]["step"]) if leads else int(curve[0]["step"])
     step = int(curve[-1]["step"])
     field, _ = load_checkpoint(ctx.file(_baseline_dep(ctx), "checkpoint"))  # train_field resumes the state in the stage folder
     res = None
@@ -211,8 +229,10 @@ def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
     if res is None:  # nothing left to train (the budget was reached before, or by the baseline): reload the state
         res = _train(ctx, field, scene, _train_config(cfg["train"], ctx, steps=step, lr_decay=lr_decay ** (step / base_steps)))
     out = _save_field(ctx, res.field, res.final_step, res.occupancy.state_dict() if res.occupancy is not None else None)
-    out["training"] = {"start_step": int(curve[0]["step"]), "steps_run": step - int(curve[0]["step"]), "final_step": step,
-                       "train_seconds": curve[-1]["wall_seconds"] - start_wall}
+    out["files"]["curve"] = curve_path
+    # steps_run: this stage's own; the times: the whole equal-time run since the baseline's end
+    out["training"] = {"start_step": own_start, "steps_run": step - own_start, "final_step": step,
+                       "curve_start_step": int(curve[0]["step"]), "train_seconds": curve[-1]["wall_seconds"] - start_wall}
     out["training"]["train_cpu_seconds"] = curve[-1]["cpu_seconds"] - start_cpu
     out["curve"] = curve
     out["budget"] = budget

@@ -10,7 +10,7 @@ from pipeline_support import fake_stages  # noqa: F401  (fixture)
 
 from pipelines import stats
 from pipelines.config import ConfigValidationError, compose_config
-from pipelines.graph import BASELINE, EQUAL_TIME, RESTART, build_plan
+from pipelines.graph import BASELINE, EQUAL_TIME, EQUAL_TIME_LEAD, RESTART, build_plan
 from pipelines.compare import best_control, best_single, comparisons, marginal_costs, reference, time_to_match
 from pipelines.run import objective
 
@@ -125,11 +125,22 @@ def test_every_pipeline_has_the_three_controls(tiny):
     assert restart.config["train"] == finetune.config["train"]
     assert restart.deps == ["scene", "pretrain/expert2"]
     equal = plan.stage(EQUAL_TIME)
-    assert set(equal.deps) == {"scene", BASELINE, "pretrain/expert0", "pretrain/expert1", "pretrain/expert2",
+    assert set(equal.deps) == {"scene", BASELINE, EQUAL_TIME_LEAD, "pretrain/expert0", "pretrain/expert1", "pretrain/expert2",
                                "finetune/top1", "finetune/top2", "finetune/ensemble"}
+    # its lead needs no mixture: it trains while the finetunes run
+    assert set(plan.stage(EQUAL_TIME_LEAD).deps) == {"scene", BASELINE, "pretrain/expert0", "pretrain/expert1", "pretrain/expert2"}
     assert equal.config["base_steps"] == tiny["train"]["pretrain"]["steps"] + tiny["train"]["finetune"]["steps"]
     roles = {m["label"]: m["role"] for m in plan.stage("report").config["models"]}
     assert roles["baseline"] == "baseline" and roles["restart"] == roles["equal_time"] == "control"
+
+
+def test_a_finetune_change_changes_the_equal_time_key_but_not_its_lead(tiny):
+    other = copy.deepcopy(tiny)
+    other["train"]["finetune"]["batch_rays"] = int(tiny["train"]["finetune"]["batch_rays"]) + 1
+    a, b = build_plan(tiny), build_plan(other)
+    assert a.stage("finetune/top1").key != b.stage("finetune/top1").key
+    assert a.stage(EQUAL_TIME).key != b.stage(EQUAL_TIME).key
+    assert a.stage(EQUAL_TIME_LEAD).key == b.stage(EQUAL_TIME_LEAD).key
 
 
 def test_controls_can_be_chosen_and_are_validated(tiny):
@@ -195,10 +206,15 @@ def test_controls_optimizer_and_lr_state(tiny, tmp_path, monkeypatch):
     first_step, first_factor = seen[BASELINE][0]
     assert first_step == pre and first_factor == pytest.approx(0.1 ** (pre / (pre + ft)), rel=1e-9)
     assert adam_steps(BASELINE) == {pre + ft}
-    # equal time: starts where the baseline ended, at the baseline's per-step decay, and keeps Adam's count
-    steps = [s for s, _ in seen[EQUAL_TIME]]
+    # equal time: starts where the baseline ended, at the baseline's per-step decay, and keeps Adam's count;
+    # its lead trains to the pretrainings' CPU seconds and the second stage continues the same run
+    steps = [s for s, _ in seen[EQUAL_TIME_LEAD] + seen[EQUAL_TIME]]
     assert steps[0] == pre + ft and steps == list(range(pre + ft, steps[-1] + 1))
-    for s, factor in seen[EQUAL_TIME]:
+    lead_curve = outputs[EQUAL_TIME_LEAD]["curve"]
+    assert outputs[EQUAL_TIME]["curve"][: len(lead_curve)] == lead_curve
+    assert outputs[EQUAL_TIME_LEAD]["budget"]["cpu_seconds"] == pytest.approx(
+        sum(outputs[n]["cpu_seconds"] for n in ("pretrain/expert0", "pretrain/expert1")), rel=1e-12)
+    for s, factor in seen[EQUAL_TIME_LEAD] + seen[EQUAL_TIME]:
         assert factor == pytest.approx(0.1 ** (s / (pre + ft)), rel=1e-9)  # two exponent paths: float rounding only
     final = outputs[EQUAL_TIME]["training"]["final_step"]
     assert adam_steps(EQUAL_TIME) == {final} and final == steps[-1] + 1

@@ -55,10 +55,12 @@ def test_a_sweep_trains_each_expert_once(base_cfg, tmp_path, fake_stages):
     assert fake_stages.count("baseline/extended") == 2 and fake_stages.count("control/restart") == 2
     # the equal-time control matches its job's mixtures' cost, which moves with lambda: one per job
     assert fake_stages.count("control/equal_time") == 4
+    # its lead run needs only the baseline and the experts: one per M
+    assert fake_stages.count("control/equal_time_lead") == 2
     pre, ft = base_cfg["train"]["pretrain"]["steps"], base_cfg["train"]["finetune"]["steps"]
     # 3 experts + (2 k-values x 4 jobs) finetunes + 2 ensembles + 2 baselines + 2 restarts, and the
-    # fake equal-time stage "trains" its config's (pretrain) steps in each of the 4 jobs
-    assert total_steps == 3 * pre + 8 * ft + 2 * ft + 2 * ft + 2 * ft + 4 * pre
+    # fake equal-time stage "trains" its config's (pretrain) steps in each of the 4 jobs, its lead in 2
+    assert total_steps == 3 * pre + 8 * ft + 2 * ft + 2 * ft + 2 * ft + 4 * pre + 2 * pre
 
 
 def test_run_stage_is_idempotent_and_serialisable(base_cfg, tmp_path, fake_stages):

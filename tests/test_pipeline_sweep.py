@@ -59,7 +59,9 @@ def test_two_by_two_sweep_through_the_cli(tmp_path, mlflow_template):
     ft = [s for s in summaries[0]["plan"]["stages"] if s["name"] == "finetune/top1"][0]["config"]["train"]["steps"]
     # optimisation steps actually executed over the whole sweep: the equal-time runs' steps follow the
     # CPU seconds the mixtures took, so they are read, not predicted
-    equal_time = sum(int(s["stages"]["control/equal_time"]["steps_run"] or 0) for s in summaries)
+    # (the lead run serves both lambdas of one M: cached in the second job)
+    equal_time = sum(int(st["steps_run"] or 0) for s in summaries for name, st in s["stages"].items()
+                     if name in ("control/equal_time", "control/equal_time_lead") and not st["cached"])
     assert equal_time > 0
     assert sum(steps_executed(s) for s in summaries) == 3 * pre + 4 * ft + 2 * ft + 2 * ft + 2 * ft + equal_time
 
