@@ -17,10 +17,10 @@ MP_START_METHOD = "spawn"
 # which ready stage a free worker takes first: the long trainings that others wait for, the
 # highest expert (the slowest pretraining) first, the evaluations when nothing else is ready;
 # the baseline and the equal-time control (the critical path: expert M-1 -> baseline -> equal-time
-# lead -> [finetunes] -> equal-time) before the finetunes, and the costliest finetune (the ensemble,
-# the last in plan order) first
+# lead -> [finetunes] -> equal-time) before the finetunes; the costliest finetune and evaluation (the
+# ensemble's, the last in plan order) first, so that no long evaluation is left alone at the end
 _PRIORITY = {"scene": 0, "pretrain": 1, "baseline": 1, "equal_time": 1, "finetune": 2, "restart": 3, "evaluate": 4, "report": 5}
-_REVERSED = ("pretrain", "finetune")  # kinds taken in reverse plan order
+_REVERSED = ("pretrain", "finetune", "evaluate")  # kinds taken in reverse plan order (the costliest last in the plan)
 
 
 class _WorkerStageError(RuntimeError):
@@ -44,6 +44,9 @@ def _warm_worker() -> None:
     import moenerf.train  # noqa: F401
     import pipelines.stages  # noqa: F401
     import pipelines.tracking  # noqa: F401
+
+    # the first Adam imports torch._dynamo (about 2 CPU s): not inside the first training stage's clock
+    torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])
 
 
 def _stage_in_worker(spec: dict[str, Any], inputs: dict[str, dict[str, Any]], workdir: str, tracking, cache: bool) -> dict[str, Any]:
