@@ -17,9 +17,13 @@ from pipelines.graph import Plan
 # already started OpenMP threads can deadlock); tests that inject fake stages use "fork"
 MP_START_METHOD = "spawn"
 # which ready stage a free worker takes first: the long trainings that others wait for, the
-# highest expert (the slowest pretraining) first, the evaluations when nothing else is ready
+# highest expert (the slowest pretraining) first, the evaluations when nothing else is ready;
+# the baseline and the equal-time control (the critical path: expert M-1 -> baseline -> equal-time
+# lead -> [finetunes] -> equal-time) before the finetunes; the costliest finetune and evaluation (the
+# ensemble's, the last in plan order) first, so that no long evaluation is left alone at the end
 POLL_S = 0.25  # how often the parent shows the workers' progress while it waits for a stage
-_PRIORITY = {"scene": 0, "pretrain": 1, "finetune": 2, "baseline": 2, "equal_time": 2, "restart": 3, "evaluate": 4, "report": 5}
+_PRIORITY = {"scene": 0, "pretrain": 1, "baseline": 1, "equal_time": 1, "finetune": 2, "restart": 3, "evaluate": 4, "report": 5}
+_REVERSED = ("pretrain", "finetune", "evaluate")  # kinds taken in reverse plan order (the costliest last in the plan)
 
 
 class _WorkerStageError(RuntimeError):
@@ -60,6 +64,9 @@ def _warm_worker() -> None:
     import pipelines.stages  # noqa: F401
     import pipelines.tracking  # noqa: F401
 
+    # the first Adam imports torch._dynamo (about 2 CPU s): not inside the first training stage's clock
+    torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])
+
 
 def _stage_in_worker(spec: dict[str, Any], inputs: dict[str, dict[str, Any]], workdir: str, tracking, cache: bool,
                      index: int = 0, count: int = 0) -> dict[str, Any]:
@@ -96,7 +103,7 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
         try:
             while pending or running:
                 ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),
-                               key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind == "pretrain" else order[s.name]))
+                               key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind in _REVERSED else order[s.name]))
                 for spec in ready[: jobs - len(running)]:
                     pending.remove(spec)
                     d = spec.to_dict()
