@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 from service.errors import RequestInvalid
@@ -120,20 +119,43 @@ def check_override_values(overrides: list[str]) -> None:
             check_number(where, leaf)
 
 
-def family_kwargs(conf_dir: Path, family: str) -> set[str] | None:
-    """The constructor options an expert family declares (its conf/expert YAML), or None."""
-    import yaml
+def family_kwargs(family: str) -> set[str] | None:
+    """The constructor arguments of an expert family's class (its ``__init__`` signature, less
+    ``self`` and the scene box the pipeline adds), or None for a family the core does not list.
 
-    path = conf_dir / "expert" / f"{family}.yaml"
-    if not path.is_file():
+    Read from the class's source with :mod:`ast` -- the API imports no torch, and importing
+    the family's module would -- so it is the same set :func:`moenerf.fields.expert_options`
+    reads from the live signature (``tests/test_service_validation.py`` compares them), and
+    an option the constructor takes but ``conf/expert/<family>.yaml`` does not list
+    (``sampling_resolution``, ``lr_table`` of the hash family) is allowed."""
+    import ast
+    from importlib import resources
+
+    from moenerf.registry import FAMILIES, family_target
+
+    if family not in FAMILIES:
         return None
-    data = yaml.safe_load(path.read_text()) or {}
-    kwargs = data.get("kwargs")
-    return set(kwargs) if isinstance(kwargs, dict) else None
+    module, qualname = family_target(family)
+    parts = module.split(".")
+    source = resources.files(parts[0]).joinpath(*parts[1:-1], parts[-1] + ".py").read_text(encoding="utf-8")
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ClassDef) and node.name == qualname:
+            for item in node.body:
+                if isinstance(item, ast.FunctionDef) and item.name == "__init__":
+                    a = item.args
+                    names = [x.arg for x in (*a.posonlyargs, *a.args, *a.kwonlyargs)]
+                    return {n for n in names if n not in ("self", "aabb")}
+    return None
 
 
-def check_config(cfg: dict[str, Any], conf_dir: Path) -> None:
-    """Finite numbers, caps, known expert options and a safe experiment name."""
+def _set_by_request(key: str, overrides: list[str]) -> bool:
+    """Whether one of the request's overrides sets ``key`` (``key=``, ``+key=``, ``++key=``)."""
+    return any(str(o).lstrip("+~").split("=", 1)[0] == key for o in overrides)
+
+
+def check_config(cfg: dict[str, Any], overrides: list[str] = ()) -> None:
+    """Finite numbers, caps, known expert options and a safe experiment name; ``overrides``
+    (what the request set) only word the message of an expert option a preset set."""
     for where, leaf in _walk(cfg, ""):
         if where.startswith(("hydra", "workdir", "scene.")):
             continue  # the server's own keys; a scene spec's numbers are the scene's
@@ -141,12 +163,21 @@ def check_config(cfg: dict[str, Any], conf_dir: Path) -> None:
         if isinstance(leaf, str):
             check_string(leaf, where)
     expert = cfg.get("expert") or {}
-    known = family_kwargs(conf_dir, str(expert.get("family", "")))
+    family = str(expert.get("family", ""))
+    known = family_kwargs(family)
     if known is not None:
         unknown = sorted(set(expert.get("kwargs") or {}) - known)
         if unknown:
-            raise RequestInvalid(f"expert.kwargs.{unknown[0]}",
-                                 f"is not an option of the {expert.get('family')} family; known: {', '.join(sorted(known))}")
+            key = f"expert.kwargs.{unknown[0]}"
+            why = f"is not an option of the {family} family"
+            if not _set_by_request(key, overrides):
+                # experiment=quick expert=hash: the preset sizes dense experts (num_voxels,
+                # mlp_hidden), which a hash expert does not take; the job could not run
+                presets = [str(o).split("=", 1)[1] for o in overrides if str(o).startswith("experiment=")]
+                source = f"experiment={presets[-1]}" if presets else "a preset"
+                why += (f" ({source} sets it for another family: choose a preset made for {family} experts "
+                        f"or set their options yourself)")
+            raise RequestInvalid(key, f"{why}; known: {', '.join(sorted(known))}")
     experiment = ((cfg.get("tracking") or {}).get("experiment"))
     if experiment is not None and not (isinstance(experiment, str) and SAFE_NAME.match(experiment)):
         raise RequestInvalid("tracking.experiment", "must be 1-100 letters, digits, '_', '.', '-', starting with a "

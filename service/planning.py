@@ -198,7 +198,7 @@ class Planner:
         if hit is not None:
             return copy.deepcopy(hit)
         cfg = self._compose(overrides)
-        check_config(cfg, self.settings.conf_dir)
+        check_config(cfg, overrides)
         plan = build_plan(cfg)  # stage keys and meta never depend on the job's name
         result = (cfg, [s.to_dict() for s in plan.stages], dict(plan.meta))
         if (cfg.get("scene") or {}).get("kind") != "dataset":

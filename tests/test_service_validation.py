@@ -90,3 +90,21 @@ def test_a_valid_job_passes_the_checks_and_its_record_has_no_server_path(client)
     assert r.status_code == 202, r.text
     state_dir = str(client.app.state.settings.state_dir)
     assert state_dir not in r.text and state_dir not in client.get(r.headers["location"], headers=H).text
+
+
+def test_a_preset_sized_for_dense_experts_with_expert_hash_names_the_preset(client):
+    # experiment=quick sets expert.kwargs.num_voxels/mlp_hidden, which a hash expert does not
+    # take: the job could not run (the pretrain stage would refuse the argument), so a 422 that
+    # says where the option came from, not one that blames the caller for a key it never sent
+    r = client.post("/jobs", json={"overrides": ["experiment=quick", "expert=hash"]}, headers=H)
+    assert field_of(r) == "expert.kwargs.mlp_hidden"
+    assert "experiment=quick sets it" in r.json()["detail"][0]["msg"]
+    r = client.post("/jobs", json={"overrides": ["experiment=tiny_hash", "+expert.kwargs.bogus=1"]}, headers=H)
+    assert field_of(r) == "expert.kwargs.bogus" and "sets it" not in r.json()["detail"][0]["msg"]
+
+
+def test_an_expert_option_the_constructor_takes_but_the_yaml_does_not_list_is_accepted(client):
+    # conf/expert/hash.yaml lists no sampling_resolution or lr_table; HashGridField takes both
+    body = {"overrides": ["experiment=tiny_hash", "+expert.kwargs.sampling_resolution=32", "+expert.kwargs.lr_table=0.02"]}
+    r = client.post("/jobs", json=body, headers=H)
+    assert r.status_code == 202, r.text

@@ -52,9 +52,18 @@ E422_QUERY = {422: _error("invalid query parameter", [{"loc": ["query", "limit"]
                           "equal to 200", "type": "less_than_equal"}], ValidationErrorOut)}
 
 
+def _printable(value):
+    """A field or message as JSON can carry it: a lone surrogate the request put in a key is
+    echoed as its escape (``\\ud800``), not a 500 while encoding the answer."""
+    if isinstance(value, str):
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
+    return value
+
+
 def _invalid(exc: RequestInvalid, where: str = "body") -> HTTPException:
-    item = {"loc": [where, *exc.loc] if exc.loc else [where, exc.field], "msg": exc.reason,
-            "type": "config_error", "field": exc.field}
+    field = _printable(exc.field)
+    item = {"loc": [where, *map(_printable, exc.loc)] if exc.loc else [where, field], "msg": _printable(exc.reason),
+            "type": "config_error", "field": field}
     return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=[item])
 
 
