@@ -148,12 +148,14 @@ def model_label_for_k(k: int) -> str:
     return f"top{k}"
 
 
-def build_plan(cfg: dict[str, Any]) -> Plan:
+def build_plan(cfg: dict[str, Any], *, validated: bool = False) -> Plan:
     """The stages a composed config (``pipelines.config.compose_config``) asks for.  The config
-    is validated and normalised first (idempotent), so a JSON request's dict works too."""
+    is validated and normalised first (idempotent), so a JSON request's dict works too;
+    ``validated=True`` says ``cfg`` is already :func:`validate`'s result (what
+    ``compose_config`` returns) and skips the second pass, which is most of a plan's cost."""
     from pipelines.config import moe_stage_options, validate
 
-    cfg = validate(cfg)
+    cfg = cfg if validated else validate(cfg)
     version = code_version()
     stages: list[StageSpec] = []
     by_name: dict[str, StageSpec] = {}

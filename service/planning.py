@@ -199,7 +199,8 @@ class Planner:
             return copy.deepcopy(hit)
         cfg = self._compose(overrides)
         check_config(cfg, overrides)
-        plan = build_plan(cfg)  # stage keys and meta never depend on the job's name
+        # _compose returns validate()'s result: no second pass. Stage keys and meta never depend on the job's name
+        plan = build_plan(cfg, validated=True)
         result = (cfg, [s.to_dict() for s in plan.stages], dict(plan.meta))
         if (cfg.get("scene") or {}).get("kind") != "dataset":
             with self._cache_lock:

@@ -22,9 +22,14 @@ CASES = [
 
 @pytest.mark.parametrize("overrides", CASES)
 def test_fast_composition_equals_hydra_composition(overrides):
+    from pipelines.graph import build_plan
+
     composer = Composer(CONF_DIR)
-    assert composer.compose(overrides, ()) == compose_config(overrides)
+    fast = composer.compose(overrides, ())
+    assert fast == compose_config(overrides)
     assert composer.fast == 1 and composer.slow == 0  # it really took the fast path
+    # the API plans the composed config without a second validate() pass: the same plan
+    assert build_plan(fast, validated=True).to_dict() == build_plan(fast).to_dict()
 
 
 def test_errors_come_from_the_full_composition():
