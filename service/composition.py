@@ -82,7 +82,12 @@ class Composer:
         cfg = copy.deepcopy(base)
         ConfigLoaderImpl._apply_overrides_to_config(parsed, cfg)
         plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
-        return validate(plain)
+        # the base is typed by the structured schema (``pipeline_schema`` in the defaults), so
+        # setting a value already checked its key and type (a wrong one raised above and the
+        # full composition answers); the schema merge of validate() would repeat that.  An
+        # added key (``+a.b=1``) is not checked by the setting: then validate() merges.
+        added = any(o.is_add() or o.is_force_add() for o in parsed)
+        return validate(plain, schema_checked=not added)
 
     def _base(self, choice: tuple[str, ...], signature: tuple) -> Any:
         key = (choice, signature)

@@ -32,11 +32,24 @@ def test_fast_composition_equals_hydra_composition(overrides):
     assert build_plan(fast, validated=True).to_dict() == build_plan(fast).to_dict()
 
 
-def test_errors_come_from_the_full_composition():
+# unknown keys and wrong types: the fast path skips validate()'s schema merge, so OmegaConf
+# must refuse these while setting the value, and the full composition then words the error
+BAD = [
+    ["experiment=tiny", "moe.nosuch=1"],
+    ["experiment=tiny", "moe.num_experts=abc"],
+    ["experiment=tiny", "train.pretrain.steps=1.5"],
+    ["experiment=tiny", "moe.ensemble=maybe"],
+    ["experiment=tiny", "data.resolution=[1,2]"],
+    ["experiment=tiny", "+nosuch=1"],
+]
+
+
+@pytest.mark.parametrize("overrides", BAD)
+def test_errors_come_from_the_full_composition(overrides):
     composer = Composer(CONF_DIR)
     with pytest.raises(ConfigValidationError) as fast:
-        composer.compose(["experiment=tiny", "moe.nosuch=1"], ())
+        composer.compose(overrides, ())
     with pytest.raises(ConfigValidationError) as full:
-        compose_config(["experiment=tiny", "moe.nosuch=1"])
+        compose_config(overrides)
     assert (fast.value.field, fast.value.reason) == (full.value.field, full.value.reason)
     assert composer.slow == 1

@@ -20,12 +20,13 @@ from pipelines.config.schema import CONTROLS, PipelineConf
 SCENE_KINDS = ("simulated", "dataset")
 
 
-def validate(cfg: dict) -> dict:
+def validate(cfg: dict, *, schema_checked: bool = False) -> dict:
     """Check a composed config and return a normalised copy: ``moe.top_k`` as a sorted list of
     ints, ``expert.capacity_factors`` as the M factors in use, the dataset path absolute,
     ``workdir`` absolute.  Raises :class:`ConfigValidationError`."""
     cfg = copy.deepcopy(cfg)
-    _check_schema(cfg)
+    if not schema_checked:  # True: ``cfg`` comes from a config typed by the schema (OmegaConf checked it)
+        _check_schema(cfg)
     _validate_scene(cfg)
     moe = cfg["moe"]
     M = moe["num_experts"]
