@@ -20,6 +20,7 @@ REST API process (which never loads torch) validates requests with it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -62,9 +63,16 @@ def option(default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MIS
 
 
 # ---- checking ------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=None)
+def _type_hints(cls: type) -> dict[str, Any]:
+    """``typing.get_type_hints`` of a config class, once: it compiles every string annotation
+    anew on each call, and a config check asks for each field's type."""
+    return typing.get_type_hints(cls)
+
+
 def field_type(cls: type, name: str) -> tuple[type, bool]:
     """(base type, whether None is allowed) of a config field: ``int | None`` -> (int, True)."""
-    hint = typing.get_type_hints(cls)[name]
+    hint = _type_hints(cls)[name]
     args = typing.get_args(hint)
     if typing.get_origin(hint) in (Union, types.UnionType) and type(None) in args:
         rest = [a for a in args if a is not type(None)]

@@ -17,6 +17,7 @@ The caps are generous (a paper-scale job is far inside them); they exist so that
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections.abc import Iterator
@@ -128,7 +129,6 @@ def family_kwargs(family: str) -> set[str] | None:
     reads from the live signature (``tests/test_service_validation.py`` compares them), and
     an option the constructor takes but ``conf/expert/<family>.yaml`` does not list
     (``sampling_resolution``, ``lr_table`` of the hash family) is allowed."""
-    import ast
     from importlib import resources
 
     from moenerf.registry import FAMILIES, family_target
@@ -138,13 +138,21 @@ def family_kwargs(family: str) -> set[str] | None:
     module, qualname = family_target(family)
     parts = module.split(".")
     source = resources.files(parts[0]).joinpath(*parts[1:-1], parts[-1] + ".py").read_text(encoding="utf-8")
+    return _init_arguments(source, qualname)
+
+
+@functools.lru_cache(maxsize=16)
+def _init_arguments(source: str, qualname: str) -> set[str] | None:
+    """The ``__init__`` arguments of class ``qualname`` in ``source`` (parsed once per content)."""
+    import ast
+
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.ClassDef) and node.name == qualname:
             for item in node.body:
                 if isinstance(item, ast.FunctionDef) and item.name == "__init__":
                     a = item.args
                     names = [x.arg for x in (*a.posonlyargs, *a.args, *a.kwonlyargs)]
-                    return {n for n in names if n not in ("self", "aabb")}
+                    return frozenset(n for n in names if n not in ("self", "aabb"))
     return None
 
 

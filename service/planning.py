@@ -13,6 +13,7 @@ import copy
 import itertools
 import math
 import threading
+import time
 from collections import OrderedDict
 from concurrent.futures import Future
 from typing import Any
@@ -51,11 +52,22 @@ class Planner:
         self._inflight: dict[tuple, Future] = {}
         self._cache_lock = threading.Lock()
         self._scenes: tuple[tuple, list[dict[str, Any]]] | None = None
+        self._fingerprint: tuple[float, tuple] | None = None
         self.composer = Composer(settings.conf_dir)
 
+    FINGERPRINT_SECONDS = 1.0  # how stale the conf/ folder's fingerprint may be
+
     def _conf_fingerprint(self) -> tuple:
+        """The conf/ folder's files, sizes and times: an edited file means new compositions.
+        Walked at most once a second (twice a request, it was a tenth of a submission's time)."""
+        now = time.monotonic()
+        cached = self._fingerprint
+        if cached is not None and now - cached[0] < self.FINGERPRINT_SECONDS:
+            return cached[1]
         root = self.settings.conf_dir
-        return tuple(sorted((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in root.rglob("*.yaml")))
+        stamp = tuple(sorted((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in root.rglob("*.yaml")))
+        self._fingerprint = (now, stamp)
+        return stamp
 
     def _compose(self, overrides: list[str]) -> dict[str, Any]:
         """``compose_config`` (pure, but ~1 s of Hydra work), memoised per override list and

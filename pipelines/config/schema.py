@@ -26,6 +26,7 @@ Layout of a composed config (``conf/config.yaml`` lists the defaults)::
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
@@ -189,6 +190,7 @@ def moe_stage_options(moe: dict[str, Any], ensemble: bool) -> dict[str, Any]:
     return out
 
 
+@functools.lru_cache(maxsize=None)  # the schema's classes do not change; validate() asks every time
 def free_form_paths(cls: type = None, prefix: str = "") -> tuple[str, ...]:
     """Dotted paths of the schema's free-form mappings (``expert.kwargs``, ``moe.gate``, ...):
     their keys are the consumer's to check, not the schema's."""
@@ -204,6 +206,27 @@ def free_form_paths(cls: type = None, prefix: str = "") -> tuple[str, ...]:
     return tuple(out)
 
 
+_SCENE_SPECS: dict[tuple[str, str], Any] = {}
+
+
+def _scene_simulator(name: str) -> Any:
+    """:func:`moenerf.registry.builtin_scene_simulator`, parsed once per file content: every
+    composition resolves the scene's spec, and parsing its YAML (~20 ms) was most of what an
+    API submission of a new config cost.  A fresh copy each time (the caller may change it)."""
+    import copy
+
+    from moenerf.registry import builtin_scene_files, builtin_scene_simulator
+
+    files = builtin_scene_files()
+    text = files[name].read_text(encoding="utf-8") if name in files else ""
+    key = (name, text)
+    if key not in _SCENE_SPECS:
+        if len(_SCENE_SPECS) > 64:  # edited scene files: old contents go
+            _SCENE_SPECS.clear()
+        _SCENE_SPECS[key] = builtin_scene_simulator(name)  # its errors (unknown scene) as they are
+    return copy.deepcopy(_SCENE_SPECS[key])
+
+
 def register_configs() -> None:
     """Register the schema (the primary config's first default), the ``scene=folder``
     option and the ``${moenerf_scene:NAME}`` resolver through which ``conf/scene/NAME.yaml``
@@ -211,9 +234,7 @@ def register_configs() -> None:
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
-    from moenerf.registry import builtin_scene_simulator
-
-    OmegaConf.register_new_resolver("moenerf_scene", builtin_scene_simulator, replace=True)
+    OmegaConf.register_new_resolver("moenerf_scene", _scene_simulator, replace=True)
 
     cs = ConfigStore.instance()
     cs.store(name=SCHEMA_NAME, node=PipelineConf)
