@@ -16,8 +16,8 @@ Phases, each in a fresh state folder (so no phase reuses another's stage cache):
    start step > 0); after an API kill the stage goes on in its own process (attempt 1).
 
 A watchdog bounds every wait (``--job-timeout``): a job that does not end in time, a stage
-process left behind, or a failed job makes the soak exit 1.  Run it under
-``flock /tmp/moenerf-heavy.lock``; it prints what it measured and the exact counts that ran.
+process left behind, or a failed job makes the soak exit 1.  Run it on an
+otherwise idle machine; it prints what it measured and the exact counts that ran.
 """
 
 from __future__ import annotations
