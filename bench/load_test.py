@@ -159,7 +159,8 @@ def warm_up(args, base: str) -> tuple[float, str]:
     import httpx
 
     t0 = time.perf_counter()
-    body = {"overrides": list(args.overrides) + ["seed=-1"], "name": "warm-up"}
+    # a seed none of the measured submissions uses (seeds must be >= 0)
+    body = {"overrides": list(args.overrides) + [f"seed={args.distinct + 10**6}"], "name": "warm-up"}
     r = httpx.post(f"{base}/jobs", json=body, headers={"Authorization": f"Bearer {args.token}"}, timeout=300)
     r.raise_for_status()
     return time.perf_counter() - t0, r.json()["id"]
