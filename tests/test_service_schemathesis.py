@@ -17,6 +17,10 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error
+# imported here, at a shallow stack: schemathesis imports it lazily from deep inside its case
+# generators, where this CPython 3.11 can fail to parse a module ("SystemError: AST
+# constructor recursion depth mismatch", a CPython bug, gh-106905) -- seen once in a full-suite collection
+import schemathesis.specs.openapi.coverage._operation  # noqa: E402,F401
 
 from service.app import create_app
 from service.planning import Planner
