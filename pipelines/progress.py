@@ -35,9 +35,10 @@ def _duration(seconds: float) -> str:
 
 
 def stage_total_steps(config: dict[str, Any]) -> int | None:
-    """The step a training stage ends at (the baseline continues its expert's steps)."""
+    """The step a training stage ends at (the baseline continues its expert's steps); None for
+    the equal-time control, which trains to a CPU-seconds budget, so no step count ends it."""
     steps = (config.get("train") or {}).get("steps")
-    if steps is None:
+    if steps is None or "eval_every_steps" in config:
         return None
     return int(steps) + int(config.get("extra_steps") or 0)
 

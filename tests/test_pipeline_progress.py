@@ -67,6 +67,8 @@ def test_without_a_current_stage_tee_is_the_callback_itself():
 def test_the_baseline_continues_its_experts_steps():
     assert stage_total_steps({"train": {"steps": 20}, "extra_steps": 10}) == 30
     assert stage_total_steps({"model": "top1"}) is None
+    # the equal-time control trains to a CPU budget: no step count ends it, so no "step 500/300"
+    assert stage_total_steps({"train": {"steps": 300}, "eval_every_steps": 75, "base_steps": 450}) is None
 
 
 # ---- stages run at once (jobs > 1): the workers' events on the parent's board ----------------------------
