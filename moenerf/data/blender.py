@@ -37,12 +37,10 @@ import numpy as np
 import torch
 
 from moenerf.data.blender_writer import write_blender  # noqa: F401  (the format's other half, re-exported)
-from moenerf.data.compositing import BACKGROUNDS, check_background, check_downscale, composite_rgba
-from moenerf.data.compositing import to_rgba as _to_rgba
+from moenerf.data.compositing import BACKGROUNDS, check_background, check_downscale, read_view
 from moenerf.data.errors import DatasetError  # noqa: F401  (re-exported: callers catch it from here)
 from moenerf.data.errors import fail as _fail
 from moenerf.data.image_formats import check_image_formats
-from moenerf.data.images import ImageReadError, read_image
 from moenerf.data.poses import aabb_from_cameras, check_pose
 from moenerf.data.scene import Scene, Split
 
@@ -109,20 +107,7 @@ def _load_split(root: Path, split: str, json_path: Path, downscale: int, backgro
         image_path = _frame_image_path(root, file_path)
         if not image_path.is_file():
             raise _fail(f"{where}: missing image {image_path}")
-        try:
-            pixels = read_image(image_path)
-        except ImageReadError as e:
-            raise _fail(f"{where}: unreadable image: {e}") from None
-        if size is None:
-            size = pixels.shape[:2]
-            if size[0] % downscale or size[1] % downscale:
-                raise _fail(f"{where}: image size {size[1]}x{size[0]} is not divisible by downscale {downscale}")
-        elif pixels.shape[:2] != size:
-            raise _fail(
-                f"{where}: image size {pixels.shape[1]}x{pixels.shape[0]} differs from the split's "
-                f"{size[1]}x{size[0]} (frame 0)"
-            )
-        rgb, alpha = composite_rgba(_to_rgba(pixels), background, downscale)
+        rgb, alpha, size = read_view(image_path, where, background, downscale, size)
         images.append(rgb)
         alphas.append(alpha)
         poses.append(pose)

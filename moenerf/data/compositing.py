@@ -54,3 +54,25 @@ def check_downscale(downscale) -> int:
     if isinstance(downscale, bool) or not isinstance(downscale, int) or downscale < 1:
         raise ValueError(f"downscale must be a positive integer, got {downscale!r}")
     return downscale
+
+
+def read_view(path, where: str, background, downscale: int, size: tuple[int, int] | None):
+    """One view of a dataset folder: ``(rgb, alpha, size)``, the image at ``path`` composited on
+    ``background`` and box-downscaled by ``downscale``.  ``size`` is the first view's (H, W), None
+    for the first view itself.  An unreadable image, a size that ``downscale`` does not divide, or a
+    size other than the first view's is a :class:`~moenerf.data.errors.DatasetError` naming ``where``."""
+    from moenerf.data.errors import fail
+    from moenerf.data.images import ImageReadError, read_image
+
+    try:
+        pixels = read_image(path)
+    except ImageReadError as e:
+        raise fail(f"{where}: unreadable image: {e}") from None
+    if size is None:
+        size = pixels.shape[:2]
+        if size[0] % downscale or size[1] % downscale:
+            raise fail(f"{where}: image size {size[1]}x{size[0]} is not divisible by downscale {downscale}")
+    elif pixels.shape[:2] != size:
+        raise fail(f"{where}: image size {pixels.shape[1]}x{pixels.shape[0]} differs from the first view's {size[1]}x{size[0]}")
+    rgb, alpha = composite_rgba(to_rgba(pixels), background, downscale)
+    return rgb, alpha, size

@@ -40,9 +40,8 @@ import numpy as np
 import torch
 
 from moenerf.cameras import ndc_rays, rays_from_poses
-from moenerf.data.compositing import check_background, check_downscale, composite_rgba, to_rgba
+from moenerf.data.compositing import check_background, check_downscale, read_view
 from moenerf.data.errors import fail
-from moenerf.data.images import ImageReadError, read_image
 from moenerf.data.poses import check_pose, llff_to_opengl
 from moenerf.data.scene import Scene, Split
 
@@ -110,17 +109,8 @@ def _read_images(root: Path, count: int, downscale: int, background) -> tuple[li
         raise fail(f"{folder}: {len(files)} images for the {count} poses of {root / 'poses_bounds.npy'}")
     images, size = [], None
     for path in files:
-        try:
-            pixels = read_image(path)
-        except ImageReadError as e:
-            raise fail(f"{path}: unreadable image: {e}") from None
-        if size is None:
-            size = pixels.shape[:2]
-            if size[0] % k or size[1] % k:
-                raise fail(f"{path}: image size {size[1]}x{size[0]} is not divisible by downscale {k}")
-        elif pixels.shape[:2] != size:
-            raise fail(f"{path}: image size {pixels.shape[1]}x{pixels.shape[0]} differs from {size[1]}x{size[0]}")
-        images.append(composite_rgba(to_rgba(pixels), background, k)[0])
+        rgb, _, size = read_view(path, str(path), background, k, size)
+        images.append(rgb)
     return images, [f"{folder.name}/{p.stem}" for p in files], folder.name
 
 

@@ -28,9 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from moenerf.data.compositing import check_background, check_downscale, composite_rgba, to_rgba
+from moenerf.data.compositing import check_background, check_downscale, read_view
 from moenerf.data.errors import fail
-from moenerf.data.images import ImageReadError, read_image
 from moenerf.data.poses import aabb_from_cameras, bounds_around_box, check_pose, opencv_to_opengl, parse_aabb
 from moenerf.data.scene import Scene, Split
 
@@ -147,17 +146,7 @@ def load_nsvf(
         rgbs, alphas, c2ws = [], [], []
         for stem in stems[split]:
             c2w = _read_pose(poses[stem])
-            try:
-                pixels = read_image(images[stem])
-            except ImageReadError as e:
-                raise fail(f"{images[stem]}: unreadable image: {e}") from None
-            if size is None:
-                size = pixels.shape[:2]
-                if size[0] % downscale or size[1] % downscale:
-                    raise fail(f"{images[stem]}: image size {size[1]}x{size[0]} is not divisible by downscale {downscale}")
-            elif pixels.shape[:2] != size:
-                raise fail(f"{images[stem]}: image size {pixels.shape[1]}x{pixels.shape[0]} differs from {size[1]}x{size[0]}")
-            rgb, alpha = composite_rgba(to_rgba(pixels), bg, downscale)
+            rgb, alpha, size = read_view(images[stem], str(images[stem]), bg, downscale, size)
             rgbs.append(rgb)
             alphas.append(alpha)
             c2ws.append(c2w)
