@@ -51,7 +51,7 @@ def make_experts(base: int, m: int, hidden: int, seed: int) -> list:
             r = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).norm(dim=-1)
             shell = (r < 0.6) & (r > 0.45)  # a thick shell: rays cross it twice, like an object's surface
             raw = torch.where(shell, torch.full_like(r, 4.0), torch.full_like(r, -30.0))
-            e.density_grid.grid.copy_(raw[None, None] + 0.3 * torch.randn(1, 1, *shape, generator=gen))
+            e.density_grid.grid.copy_(raw[None, ..., None] + 0.3 * torch.randn(1, *shape, 1, generator=gen))  # [1, nx, ny, nz, 1]
             e.feature_grid.grid.normal_(0.0, 0.5, generator=gen)
         experts.append(e)
     return experts

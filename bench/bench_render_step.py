@@ -76,7 +76,7 @@ def shell_field(voxels: int, seed: int):
         r = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).norm(dim=-1)
         shell = (r < 0.6) & (r > 0.45)
         raw = torch.where(shell, torch.full_like(r, 4.0), torch.full_like(r, -30.0))
-        field.density_grid.grid.copy_(raw[None, None] + 0.3 * torch.randn(1, 1, *shape, generator=gen))
+        field.density_grid.grid.copy_(raw[None, ..., None] + 0.3 * torch.randn(1, *shape, 1, generator=gen))  # [1, nx, ny, nz, 1]
         field.feature_grid.grid.normal_(0.0, 0.5, generator=gen)
     return field
 

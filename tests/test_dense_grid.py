@@ -105,3 +105,67 @@ def test_param_groups_cover_every_parameter_once():
     grouped = [p for g in f.param_groups() for p in g["params"]]
     assert len(grouped) == len(list(f.parameters()))
     assert {id(p) for p in grouped} == {id(p) for p in f.parameters()}
+
+
+# ---- the channels-last grid and its lookup -------------------------------------------------------
+# The reference is grid_sample(align_corners=True, padding_mode="zeros") on the channels-first view,
+# the formulation the grid had before it was stored channels-last.  Both sum 8 weighted vertex
+# values, with weights computed in a different order: float32 rounding, a few ulps of values of
+# size ~3 (init_std 1, 8 terms) -> atol 1e-5; gradients sum up to a few hundred weighted terms per
+# vertex -> atol 1e-4.
+def _reference(grid, xn):
+    from torch.nn.functional import grid_sample
+
+    ref = grid.channels_first().detach().contiguous().requires_grad_()
+    out = grid_sample(ref, xn.flip(-1).reshape(1, 1, 1, -1, 3), align_corners=True).reshape(grid.channels, -1).T
+    return ref, out
+
+
+@pytest.mark.parametrize("where", ["inside", "beyond the faces", "on the faces and corners"])
+def test_grid_lookup_equals_grid_sample_with_zero_padding(where):
+    from moenerf.fields.encoding import DenseGrid
+
+    torch.manual_seed(0)
+    grid = DenseGrid(12, (7, 5, 9), init_std=1.0)
+    xn = {
+        "inside": torch.rand(4000, 3) * 2 - 1,
+        "beyond the faces": torch.rand(4000, 3) * 3.6 - 1.8,  # some more than a cell out: zero
+        "on the faces and corners": torch.tensor([[1.0, 1.0, 1.0], [-1.0, -1.0, -1.0], [1.0, 0.0, -1.0], [1.0 + 1e-6, 0.3, 0.2]]),
+    }[where]
+    out = grid(xn)
+    ref, expected = _reference(grid, xn)
+    torch.testing.assert_close(out, expected, rtol=0, atol=1e-5)
+    g = torch.randn_like(out)
+    out.backward(g)
+    expected.backward(g)
+    torch.testing.assert_close(grid.grid.grad, ref.grad.permute(0, 2, 3, 4, 1), rtol=0, atol=1e-4)
+    if where == "beyond the faces":
+        far = (xn.abs() > 1 + 2.0 / 4).any(dim=-1)  # over a cell (at most 2/(5-1)) beyond a face
+        assert far.any() and bool((out[far] == 0).all())
+
+
+def test_grid_is_contiguous_channels_last_and_its_table_a_view():
+    from moenerf.fields.encoding import DenseGrid
+
+    grid = DenseGrid(3, (4, 5, 6))
+    assert tuple(grid.grid.shape) == (1, 4, 5, 6, 3) and grid.grid.is_contiguous()
+    assert grid.table().data_ptr() == grid.grid.data_ptr() and tuple(grid.table().shape) == (120, 3)
+    assert tuple(grid.channels_first().shape) == (1, 3, 4, 5, 6)
+    grid.resample((8, 10, 12))
+    assert tuple(grid.grid.shape) == (1, 8, 10, 12, 3) and grid.grid.is_contiguous()
+
+
+def test_a_checkpoint_of_the_channels_first_layout_loads_converted():
+    f = small()
+    with torch.no_grad():
+        for p in (f.density_grid.grid, f.feature_grid.grid):
+            p.normal_()
+    state = {k: v.clone() for k, v in f.state_dict().items()}
+    for key in ("density_grid.grid", "feature_grid.grid"):  # as the earlier layout saved them
+        state[key] = state[key].permute(0, 4, 1, 2, 3).contiguous()
+    g = small()
+    g.load_state_dict(state)
+    x = torch.rand(500, 3) - 0.5
+    d = torch.nn.functional.normalize(torch.randn(500, 3), dim=-1)
+    for a, b in zip(f(x, d), g(x, d)):
+        assert torch.equal(a, b)  # the same values in the same places: the same computation

@@ -78,7 +78,7 @@ def test_skip_drops_the_step_counts_it_and_goes_on(tmp_path):
 def test_training_refuses_a_field_with_nan_parameters():
     field = dense()
     with torch.no_grad():
-        field.density_grid.grid[..., :2] = float("nan")
+        field.density_grid.grid[:, :, :, :2] = float("nan")  # [1, nx, ny, nz, 1]: two z slabs
     with pytest.raises(NonFiniteError, match=r"density_grid\.grid \(\d+ of \d+ values\)"):
         train_field(field, SCENE, cfg())
 
@@ -103,7 +103,7 @@ def test_a_mixture_with_a_partly_nan_expert_stops():
     moe = build_moe(experts, MoEConfig(top_k=2, gate={"resolution": 8}))
     with torch.no_grad():
         grid = moe.experts[1].density_grid.grid
-        grid[..., : grid.shape[-1] // 2] = float("nan")
+        grid[:, :, :, : grid.shape[3] // 2] = float("nan")  # [1, nx, ny, nz, C]: half of the z range
     with pytest.raises(NonFiniteError, match=r"experts\.1\.density_grid"):
         train_field(moe, SCENE, cfg(steps=3))
 

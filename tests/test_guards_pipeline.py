@@ -22,7 +22,7 @@ def _nan_baseline(ctx):
     scene = make_scene(n_train=2, n_test=1, size=8)
     field = build_field("dense", aabb=scene.aabb.tolist(), num_voxels=8**3, mlp_hidden=8, upsample_steps=[])
     with torch.no_grad():
-        field.density_grid.grid[..., :3] = float("nan")
+        field.density_grid.grid[:, :, :, :3] = float("nan")  # [1, nx, ny, nz, 1]: three z slabs
     cfg = TrainConfig(steps=3, batch_rays=32, progress=False, occupancy_every=0, carve=False)
     return _train_and_save(ctx, field, scene, cfg)
 

@@ -89,7 +89,7 @@ def test_gate_init_from_an_expert_feature_grid():
     gate = build_gate({"resolution": 4, "init": "expert"}, 3)
     src = DenseGrid(12, (4, 4, 4), init_std=1.0)
     gate.init_from_grid(src)
-    assert torch.equal(gate.encoding.as_grid(), src.grid)  # a copy: exact
+    assert torch.equal(gate.encoding.as_grid(), src.channels_first())  # a copy: exact
     with pytest.raises(ValueError, match="has 3 channels, the gate 12"):
         gate.init_from_grid(DenseGrid(3, (4, 4, 4)))
 
@@ -127,11 +127,11 @@ def test_dense_gate_grid_interpolates_as_a_dense_grid():
 
     ref = DenseGrid(5, (4, 6, 7), init_std=1.0)
     table = DenseTable(5, (4, 6, 7))
-    table.load_grid(ref.grid.detach())
+    table.load_grid(ref.channels_first().detach())
     xn = torch.rand(300, 3) * 2 - 1
     xn[:3] = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [1.0, -1.0, 0.3]])  # corners, faces
     assert torch.allclose(table(xn), ref(xn), atol=1e-5)
-    assert torch.equal(table.as_grid(), ref.grid.detach())  # load/as_grid round trip: exact
+    assert torch.equal(table.as_grid(), ref.channels_first().detach())  # load/as_grid round trip: exact
     assert (table(torch.tensor([[1.2, 0.0, 0.0]])) == 0).all()  # outside the box
     x64 = xn.double()
     assert torch.allclose(table.double()(x64), ref.double()(x64), atol=1e-12)

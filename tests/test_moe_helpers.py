@@ -27,7 +27,7 @@ def dense_experts(
             axes = [torch.linspace(-1, 1, s) for s in shape]
             r = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).norm(dim=-1)
             raw = torch.where(r < ball, torch.full_like(r, 10.0), torch.full_like(r, -30.0))
-            e.density_grid.grid.copy_(raw[None, None] + 0.3 * torch.randn(1, 1, *shape, generator=gen))
+            e.density_grid.grid.copy_(raw[None, ..., None] + 0.3 * torch.randn(1, *shape, 1, generator=gen))  # [1, nx, ny, nz, 1]
             e.feature_grid.grid.normal_(0.0, 1.0, generator=gen)
         experts.append(e)
     return experts

@@ -66,7 +66,7 @@ def test_results_json_records_the_count_of_every_tensor(tmp_path):
 
     field = build_field("dense", aabb=[[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], num_voxels=6**3)
     with torch.no_grad():
-        field.density_grid.grid[..., 0].zero_()  # some zeros, so "nonzero" differs from "total"
+        field.density_grid.grid[:, 0].zero_()  # the first x-slab: some zeros, so "nonzero" differs from "total"
     cfg = EvalConfig(max_images=1, write_renders=False, occupancy_resolution=0)
     evaluate_field(field, make_scene(n_train=1, n_test=1, size=4), cfg, out_dir=tmp_path)
     results = json.loads((tmp_path / "results.json").read_text())

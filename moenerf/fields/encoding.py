@@ -20,42 +20,119 @@ def positional_encoding_dim(dim: int, num_freqs: int) -> int:
     return dim * (1 + 2 * num_freqs)
 
 
+def trilinear_corners(xn: Tensor, shape: tuple[int, int, int]) -> tuple[Tensor, Tensor]:
+    """The 8 vertices of each point's cell in a vertex grid of ``shape`` over [-1, 1]^3 and their
+    trilinear weights: rows [P, 8] (vertex (i, j, k) is row (i * ny + j) * nz + k; x indexes i)
+    and weights [P, 8].
+
+    ``grid_sample(align_corners=True, padding_mode="zeros")`` semantics, exactly: a vertex outside
+    the grid reads zero, so a point more than one cell outside reads zero and a point within one
+    cell of a face blends the face's values with zero.  Such vertices get weight 0 and a clamped
+    (valid) row.  The arithmetic runs on [3, P] rows (one contiguous row per axis), not on [P, 3]:
+    an elementwise op over a size-3 last dimension does not vectorise.  Rows are int32 (sorting
+    them in the backward pass is about twice as fast as int64) while the grid has < 2^31 vertices.
+    """
+    dtype, device = xn.dtype, xn.device
+    itype = torch.int32 if shape[0] * shape[1] * shape[2] < 2**31 else torch.int64
+    size = torch.tensor(shape, dtype=dtype, device=device)[:, None]
+    u = (xn.t() + 1.0).mul_(0.5 * (size - 1.0))  # [3, P], vertex units
+    lo = u.floor()
+    f = u - lo
+    lo_valid = (lo >= 0) & (lo <= size - 1.0)
+    hi_valid = (lo >= -1.0) & (lo <= size - 2.0)
+    if bool(lo_valid.all()) and bool(hi_valid.all()):
+        hi_w, lo_w = f, 1.0 - f  # every point strictly inside: the common case
+        lo = lo.to(itype)
+        hi = lo + 1
+    else:
+        # the last vertex of an axis (f == 0 there) and points near or beyond a face
+        lo_w = torch.where(lo_valid, 1.0 - f, torch.zeros_like(f))
+        hi_w = torch.where(hi_valid, f, torch.zeros_like(f))
+        top = torch.tensor(shape, dtype=itype, device=device)[:, None] - 1
+        lo_i = lo.clamp(min=-1, max=float(max(shape))).to(itype)  # bounded before the cast
+        lo, hi = lo_i.clamp(min=0).minimum(top), (lo_i + 1).clamp(min=0).minimum(top)
+    nx, ny, nz = shape
+    stride = torch.tensor([ny * nz, nz, 1], dtype=itype, device=device)[:, None]
+    lo, hi = lo * stride, hi * stride
+    rows = torch.stack([lo, hi], 1)  # [3, 2, P]
+    weights = torch.stack([lo_w, hi_w], 1)
+    idx = (rows[0][:, None, None] + rows[1][None, :, None]) + rows[2][None, None, :]  # [2, 2, 2, P]
+    w = (weights[0][:, None, None] * weights[1][None, :, None]) * weights[2][None, None, :]
+    return idx.reshape(8, -1).t(), w.reshape(8, -1).t()
+
+
 class DenseGrid(nn.Module):
     """A dense C-channel voxel grid over [-1, 1]^3, read by trilinear interpolation.
 
     Values sit on the grid's vertices (``align_corners=True``: the corner voxels'
     centres are the box corners); points outside the box read zeros.
+
+    Layout: ``grid`` is a contiguous [1, nx, ny, nz, C] parameter, *channels last* (x indexes
+    the first spatial axis): a vertex's C values are adjacent in memory, so one lookup reads 8
+    rows of C floats instead of 8 x C scattered floats.  Reads go through
+    :func:`trilinear_corners` and :func:`weighted_row_gather` on its [nx*ny*nz, C] view; with 12
+    channels on the CPU that is several times faster, forward and backward, than ``grid_sample``
+    on a channels-first grid (``bench/bench_families.py``).  The parameter is contiguous, not a
+    channels-last *memory format* of a [1, C, ...] tensor: fused Adam copies such tensors each
+    step.  ``channels_first()`` gives the [1, C, nx, ny, nz] view ``F.interpolate`` wants.
+    Checkpoints of the earlier channels-first layout (state-dict version 1) load converted.
     """
+
+    _version = 2  # 1: grid was [1, C, nx, ny, nz]
 
     def __init__(self, channels: int, shape: list[int] | tuple[int, int, int], init_std: float = 0.0) -> None:
         super().__init__()
         self.channels = int(channels)
         self.shape = tuple(int(s) for s in shape)
-        grid = torch.zeros(1, self.channels, *self.shape)
+        grid = torch.zeros(1, *self.shape, self.channels)
         if init_std > 0:
             grid.normal_(0.0, init_std)
         self.grid = nn.Parameter(grid)
 
-    def forward(self, xn: Tensor) -> Tensor:
-        """xn: [P, 3] in [-1, 1] (x, y, z) -> [P, C]."""
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, *args, **kwargs) -> None:
+        # moenerf's checkpoints keep a plain dict (no version metadata): the layout is told by the
+        # shape, [1, C, nx, ny, nz] where this grid is [1, nx, ny, nz, C]; where both read the same
+        # (C == nx == ny == nz) the version decides when there is one, else the current layout
+        key = prefix + "grid"
+        value = state_dict.get(key)
+        if isinstance(value, Tensor) and value.dim() == 5:
+            old_shape, new_shape = (1, self.channels, *self.shape), (1, *self.shape, self.channels)
+            old = tuple(value.shape) == old_shape and (old_shape != new_shape or (local_metadata or {}).get("version", 2) < 2)
+            if old:
+                state_dict[key] = value.permute(0, 2, 3, 4, 1).contiguous()
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, *args, **kwargs)
+
+    def channels_first(self) -> Tensor:
+        """The grid as a [1, C, nx, ny, nz] view (what ``F.interpolate``/``grid_sample`` take)."""
+        return self.grid.permute(0, 4, 1, 2, 3)
+
+    def table(self) -> Tensor:
+        """The grid as rows [nx*ny*nz, C] (vertex (i, j, k) is row (i * ny + j) * nz + k): a view."""
+        return self.grid.view(-1, self.channels)
+
+    def corners(self, xn: Tensor) -> tuple[Tensor, Tensor]:
+        """:func:`trilinear_corners` of ``xn`` in this grid (share them with a grid of the same shape)."""
+        return trilinear_corners(xn.to(self.grid.dtype), self.shape)
+
+    def forward(self, xn: Tensor, corners: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """xn: [P, 3] in [-1, 1] (x, y, z) -> [P, C].  ``corners``: ``self.corners(xn)`` when the
+        caller has them already (a grid of the same shape read at the same points)."""
         if xn.shape[0] == 0:
             return xn.new_zeros(0, self.channels)
-        # grid_sample indexes the last spatial dim with the first coordinate: pass (z, y, x).
-        g = xn.flip(-1).reshape(1, 1, 1, -1, 3).to(self.grid.dtype)
-        out = F.grid_sample(self.grid, g, mode="bilinear", padding_mode="zeros", align_corners=True)
-        return out.reshape(self.channels, -1).T
+        idx, w = self.corners(xn) if corners is None else corners
+        return weighted_row_gather(idx, w, self.table())[0]
 
     @torch.no_grad()
     def resample(self, shape: list[int] | tuple[int, int, int]) -> None:
         """Trilinearly resample to a new shape (progressive upscaling)."""
         self.shape = tuple(int(s) for s in shape)
-        new = F.interpolate(self.grid.data, size=self.shape, mode="trilinear", align_corners=True)
-        self.grid = nn.Parameter(new.contiguous())
+        new = F.interpolate(self.channels_first().data, size=self.shape, mode="trilinear", align_corners=True)
+        self.grid = nn.Parameter(new.permute(0, 2, 3, 4, 1).contiguous())
 
     def total_variation(self) -> Tensor:
         g = self.grid
         tv = g.new_zeros(())
-        for dim in (2, 3, 4):
+        for dim in (1, 2, 3):
             if g.shape[dim] > 1:
                 tv = tv + (g.diff(dim=dim) ** 2).mean()
         return tv

@@ -133,12 +133,12 @@ class DensityFilter(nn.Module):
         lo, hi = aabb[0].double(), aabb[1].double()
         axes = [torch.linspace(0.0, 1.0, n, dtype=torch.float64) for n in self.shape]
         u = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
-        target = self.grid.grid
+        target = self.grid.grid  # [1, nx, ny, nz, 1]
         out = torch.empty(u.shape[0], dtype=torch.float64)
         for s in range(0, u.shape[0], chunk):
             pts = (lo + u[s : s + chunk] * (hi - lo)).to(device=target.device, dtype=target.dtype)
             out[s : s + chunk] = density_fn(pts).reshape(-1).double().cpu()
-        raw = inverse_softplus(out * self.scale.double().cpu()).reshape(1, 1, *self.shape)
+        raw = inverse_softplus(out * self.scale.double().cpu()).reshape(target.shape)
         target.copy_(raw.to(dtype=target.dtype, device=target.device))
 
     def param_groups(self, lr: float) -> list[dict[str, Any]]:

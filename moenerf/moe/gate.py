@@ -256,7 +256,7 @@ class GridGate(Gate):
             raise ValueError(
                 f"gate init 'expert': the expert's feature grid has {grid.channels} channels, the gate {self.encoding.channels}"
             )
-        src = grid.grid.detach().to(self.encoding.table.dtype)
+        src = grid.channels_first().detach().to(self.encoding.table.dtype)
         self.encoding.load_grid(F.interpolate(src, size=self.encoding.shape, mode="trilinear", align_corners=True))
 
 

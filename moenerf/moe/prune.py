@@ -121,7 +121,7 @@ class DenseGridReads:
     @torch.no_grad()
     def prune(self) -> dict[str, int]:
         read = self.read
-        self.grid.grid.data[:, :, ~read] = 0
+        self.grid.grid.data[:, ~read] = 0  # [1, nx, ny, nz, C]: the read mask covers the spatial axes
         return {"entries": int(read.numel()), "read_entries": int(read.sum()), "channels": self.grid.channels}
 
 
