@@ -50,9 +50,13 @@ class Samples:
         return int(self.ray_ids.shape[0])
 
     def select(self, keep: Tensor) -> "Samples":
-        """Keep a subset (a boolean mask or sorted indices); order, hence ray sorting, is preserved."""
+        """Keep a subset (a boolean mask or sorted indices); order, hence ray sorting, is preserved.
+        A mask becomes indices once: indexing five tensors with a mask would find them five times."""
+        if keep.dtype == torch.bool:
+            keep = keep.nonzero().squeeze(1)
         return Samples(
-            self.positions[keep], self.directions[keep], self.ray_ids[keep], self.t[keep], self.deltas[keep], self.num_rays
+            self.positions.index_select(0, keep), self.directions.index_select(0, keep), self.ray_ids.index_select(0, keep),
+            self.t.index_select(0, keep), self.deltas.index_select(0, keep), self.num_rays
         )
 
 
@@ -124,8 +128,9 @@ def sample_uniform(
     t1 = torch.minimum(t0 + step, t_end[ray_ids])
     deltas = (t1 - t0).clamp(min=0)
     t_mid = 0.5 * (t0 + t1)
-    positions = origins[ray_ids] + dirs[ray_ids] * t_mid[:, None]
-    return Samples(positions, dirs[ray_ids], ray_ids, t_mid, deltas, num_rays)
+    sample_dirs = dirs.index_select(0, ray_ids)
+    positions = origins.index_select(0, ray_ids) + sample_dirs * t_mid[:, None]
+    return Samples(positions, sample_dirs, ray_ids, t_mid, deltas, num_rays)
 
 
 def optical_depth(sigma: Tensor, deltas: Tensor) -> Tensor:
@@ -202,7 +207,8 @@ def skip_empty(field, samples: Samples, threshold: float) -> Samples:
         return samples
     alpha = alpha_from_density(field.skip_density(samples.positions), samples.deltas)
     keep = (alpha > threshold) | torch.isnan(alpha)  # a NaN is kept, to surface in the render, not skipped as empty
-    samples, alpha = samples.select(keep), alpha[keep]
+    keep = keep.nonzero().squeeze(1)
+    samples, alpha = samples.select(keep), alpha.index_select(0, keep)
     if len(samples) == 0:
         return samples
     sigma_proxy = -torch.log1p(-alpha.clamp(max=1 - 1e-7)) / samples.deltas.clamp(min=1e-30)

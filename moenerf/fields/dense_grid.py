@@ -135,8 +135,8 @@ class DenseGridField(Field):
             self.rgbnet[-1].bias.zero_()
 
     # ---- the field -----------------------------------------------------------------------------
-    def _sigma(self, xn: Tensor, corners: tuple[Tensor, Tensor] | None = None) -> Tensor:
-        raw = self.density_grid(xn, corners)[:, 0]
+    def _sigma(self, xn: Tensor) -> Tensor:
+        raw = self.density_grid(xn)[:, 0]
         return F.softplus(raw + self.act_shift) / self.voxel_size
 
     def density(self, x: Tensor) -> Tensor:
@@ -146,9 +146,8 @@ class DenseGridField(Field):
     def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
         cost.record(self.cost_name + ".forward", x.shape[0], self.flops_per_point()["forward"])
         xn = self.normalize(x)
-        corners = self.density_grid.corners(xn) if xn.shape[0] else None  # both grids have one shape
-        sigma = self._sigma(xn, corners)
-        feat = self.feature_grid(xn, corners)
+        sigma = self._sigma(xn)
+        feat = self.feature_grid(xn)
         h = torch.cat([feat, positional_encoding(d.to(feat.dtype), self.view_freqs)], dim=-1)
         rgb = torch.sigmoid(self.rgbnet(h))
         return rgb, sigma

@@ -28,37 +28,44 @@ def trilinear_corners(xn: Tensor, shape: tuple[int, int, int]) -> tuple[Tensor, 
     ``grid_sample(align_corners=True, padding_mode="zeros")`` semantics, exactly: a vertex outside
     the grid reads zero, so a point more than one cell outside reads zero and a point within one
     cell of a face blends the face's values with zero.  Such vertices get weight 0 and a clamped
-    (valid) row.  The arithmetic runs on [3, P] rows (one contiguous row per axis), not on [P, 3]:
-    an elementwise op over a size-3 last dimension does not vectorise.  Rows are int32 (sorting
-    them in the backward pass is about twice as fast as int64) while the grid has < 2^31 vertices.
+    (valid) row.  The arithmetic runs axis by axis on [P] vectors and the 8 products are stacked
+    once: elementwise ops over a [P, 3] (or [P, 2, 2, 2]) layout loop over a tiny inner dimension
+    and do not vectorise.  Rows are int32 (sorting them in the backward pass is about twice as
+    fast as int64) while the grid has < 2^31 vertices.
     """
-    dtype, device = xn.dtype, xn.device
     itype = torch.int32 if shape[0] * shape[1] * shape[2] < 2**31 else torch.int64
-    size = torch.tensor(shape, dtype=dtype, device=device)[:, None]
-    u = (xn.t() + 1.0).mul_(0.5 * (size - 1.0))  # [3, P], vertex units
-    lo = u.floor()
-    f = u - lo
-    lo_valid = (lo >= 0) & (lo <= size - 1.0)
-    hi_valid = (lo >= -1.0) & (lo <= size - 2.0)
-    if bool(lo_valid.all()) and bool(hi_valid.all()):
-        hi_w, lo_w = f, 1.0 - f  # every point strictly inside: the common case
-        lo = lo.to(itype)
-        hi = lo + 1
-    else:
-        # the last vertex of an axis (f == 0 there) and points near or beyond a face
-        lo_w = torch.where(lo_valid, 1.0 - f, torch.zeros_like(f))
-        hi_w = torch.where(hi_valid, f, torch.zeros_like(f))
-        top = torch.tensor(shape, dtype=itype, device=device)[:, None] - 1
-        lo_i = lo.clamp(min=-1, max=float(max(shape))).to(itype)  # bounded before the cast
-        lo, hi = lo_i.clamp(min=0).minimum(top), (lo_i + 1).clamp(min=0).minimum(top)
-    nx, ny, nz = shape
-    stride = torch.tensor([ny * nz, nz, 1], dtype=itype, device=device)[:, None]
-    lo, hi = lo * stride, hi * stride
-    rows = torch.stack([lo, hi], 1)  # [3, 2, P]
-    weights = torch.stack([lo_w, hi_w], 1)
-    idx = (rows[0][:, None, None] + rows[1][None, :, None]) + rows[2][None, None, :]  # [2, 2, 2, P]
-    w = (weights[0][:, None, None] * weights[1][None, :, None]) * weights[2][None, None, :]
-    return idx.reshape(8, -1).t(), w.reshape(8, -1).t()
+    strides = (shape[1] * shape[2], shape[2], 1)
+    rows, weights = [], []
+    for axis in range(3):
+        n = shape[axis]
+        u = (xn[:, axis] + 1.0) * (0.5 * (n - 1))  # vertex units
+        lo = u.floor()
+        f = u - lo
+        if bool(((lo >= 0) & (lo <= n - 2)).all()):  # every point strictly inside: the common case
+            w_lo, w_hi = 1.0 - f, f
+            i_lo = lo.to(itype)
+            i_hi = i_lo + 1
+        else:  # the last vertex of the axis (f == 0 there) and points near or beyond a face
+            zero = torch.zeros_like(f)
+            w_lo = torch.where((lo >= 0) & (lo <= n - 1), 1.0 - f, zero)
+            w_hi = torch.where((lo >= -1) & (lo <= n - 2), f, zero)
+            lo_i = lo.clamp(min=-1, max=n).to(itype)  # bounded before the cast (NaN -> 0 weight anyway)
+            i_lo, i_hi = lo_i.clamp(min=0, max=n - 1), (lo_i + 1).clamp(min=0, max=n - 1)
+        if strides[axis] != 1:
+            i_lo, i_hi = i_lo * strides[axis], i_hi * strides[axis]
+        rows.append((i_lo, i_hi))
+        weights.append((w_lo, w_hi))
+    (x0, x1), (y0, y1), (z0, z1) = rows
+    (a0, a1), (b0, b1), (c0, c1) = weights
+    xy_rows = (x0 + y0, x0 + y1, x1 + y0, x1 + y1)
+    xy_weights = (a0 * b0, a0 * b1, a1 * b0, a1 * b1)
+    # each product written straight into its column (torch.stack(dim=1) of [P] vectors is ~50x slower)
+    idx = torch.empty(xn.shape[0], 8, dtype=itype, device=xn.device)
+    w = torch.empty(xn.shape[0], 8, dtype=xn.dtype, device=xn.device)
+    for k in range(8):
+        torch.add(xy_rows[k // 2], (z0, z1)[k % 2], out=idx[:, k])
+        torch.mul(xy_weights[k // 2], (c0, c1)[k % 2], out=w[:, k])
+    return idx, w
 
 
 class DenseGrid(nn.Module):
@@ -72,7 +79,8 @@ class DenseGrid(nn.Module):
     rows of C floats instead of 8 x C scattered floats.  Reads go through
     :func:`trilinear_corners` and :func:`weighted_row_gather` on its [nx*ny*nz, C] view; with 12
     channels on the CPU that is several times faster, forward and backward, than ``grid_sample``
-    on a channels-first grid (``bench/bench_families.py``).  The parameter is contiguous, not a
+    on a channels-first grid (``bench/bench_families.py``).  A one-channel grid (density) is read
+    with ``grid_sample``, which is the faster of the two there.  The parameter is contiguous, not a
     channels-last *memory format* of a [1, C, ...] tensor: fused Adam copies such tensors each
     step.  ``channels_first()`` gives the [1, C, nx, ny, nz] view ``F.interpolate`` wants.
     Checkpoints of the earlier channels-first layout (state-dict version 1) load converted.
@@ -119,6 +127,13 @@ class DenseGrid(nn.Module):
         caller has them already (a grid of the same shape read at the same points)."""
         if xn.shape[0] == 0:
             return xn.new_zeros(0, self.channels)
+        if self.channels == 1:
+            # one channel: grid_sample's per-channel gather is one gather, and on the CPU it is
+            # ~4x faster forward than a gather of 1-float rows (per-row overhead); for C == 1 the
+            # channels-first view is the same memory, contiguous
+            g = xn.flip(-1).reshape(1, 1, 1, -1, 3).to(self.grid.dtype)
+            out = F.grid_sample(self.channels_first(), g, mode="bilinear", padding_mode="zeros", align_corners=True)
+            return out.reshape(-1, 1)
         idx, w = self.corners(xn) if corners is None else corners
         return weighted_row_gather(idx, w, self.table())[0]
 
