@@ -15,11 +15,26 @@ the "Model training" sidebar instead of the GenAI one), so every link carries it
 
 The experiment is also tagged ``mlflow.experimentKind=custom_model_development`` (what the UI's
 "experiment type" setting writes), so it opens in that mode without the query parameter too.
+
+The comparison at first sight (``comparison`` link): the runs table's columns, its expanded rows
+and the chart cards are browser state (``localStorage``), and a first visit shows one collapsed
+parent row with the attribute columns only (Source, Models, Dataset).  What the UI reads from
+the server instead is a *shared view*: ``?viewStateShareKey=<key>`` on the runs route loads the
+experiment tag ``mlflow.sharedViewState.<key>`` (an envelope ``{name, createdAt, updatedAt,
+state}`` whose ``state`` is the JSON of the search facets -- ``searchFilter``, ``orderByKey``,
+``orderByAsc`` -- and of the UI state -- ``selectedColumns``, ``compareRunCharts``,
+``compareRunSections``, ...; the UI's own "Share" writes the same).  The UI ignores the key when
+the URL also carries a search facet, so the link carries nothing else but ``workflowType`` and
+``compareRunsMode``.  Each pipeline run writes one such view (:func:`comparison_view`): its
+evaluate runs listed flat, best test PSNR first, with PSNR, GFLOPs per image and the other
+headline metrics as columns, and in the chart view a PSNR-against-GFLOPs scatter first (its
+axes fitted to the data, so 1 dB shows; bar charts start at zero).
 """
 
 from __future__ import annotations
 
 import json
+import re
 import urllib.parse
 from typing import Any
 
@@ -27,6 +42,14 @@ DEFAULT_UI_PORT = 5000  # `mlflow ui`'s default
 ML_MODE = "machine_learning"
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 EXPERIMENT_KIND = "custom_model_development"
+SHARED_VIEW_TAG = "mlflow.sharedViewState."  # + the share key: an experiment tag the UI reads
+SHARE_KEY_PARAM = "viewStateShareKey"
+MAX_EXPERIMENT_TAG_LEN = 20000  # mlflow.utils.validation.MAX_EXPERIMENT_TAG_VAL_LENGTH (3.18)
+# the evaluate runs' metrics (pipelines.results.summarize_results) shown as columns, in this order
+COMPARISON_COLUMNS = ("psnr", "gflops_per_image", "val_psnr", "ssim", "lpips", "nonzero_parameters",
+                      "render_seconds_per_image")
+COLUMN_WIDTH = 120  # pixels
+COMPARISON_SECTION = "Comparison"  # sorts before the image sections (gate, view) and "Model metrics"
 
 
 def ui_command(tracking: dict[str, Any] | None, port: int = DEFAULT_UI_PORT) -> str | None:
@@ -69,11 +92,68 @@ def evaluate_filter(parent_run_id: str) -> str:
     return f"tags.`mlflow.parentRunId` = '{parent_run_id}' and tags.`moenerf.kind` = 'evaluate'"
 
 
-def evaluations_url(base: str, experiment_id: str, parent_run_id: str) -> str:
-    """Known before any stage ran: the chart view of this pipeline's evaluate runs."""
-    # the runs tab's own route: /experiments/<id> redirects there and drops searchFilter on the way
-    query = _query({"workflowType": ML_MODE, "searchFilter": evaluate_filter(parent_run_id), "compareRunsMode": "CHART"})
-    return f"{base}/#/experiments/{experiment_id}/runs?{query}"
+def share_key(parent_run_id: str) -> str:
+    """The shared view's key (URL parameter and tag suffix): one per pipeline run."""
+    return "moenerf-" + re.sub(r"[^\w\-]", "_", parent_run_id)
+
+
+def column_key(kind: str, name: str) -> str:
+    """The UI's canonical column key (``makeCanonicalSortKey``): ``metrics.`psnr```."""
+    return f"{kind}.`{name}`"
+
+
+def runs_filter(run_ids: list[str]) -> str:
+    """The runs-table filter for exactly these runs (a finished pipeline's evaluate runs, cached ones
+    included: those belong to the pipeline run that computed them)."""
+    return "attributes.run_id IN (" + ", ".join(f"'{r}'" for r in run_ids) + ")"
+
+
+def comparison_state(search_filter: str) -> dict[str, Any]:
+    """The runs page's state for comparing a pipeline's models (see the module doc)."""
+    section = f"{COMPARISON_SECTION.lower()}-section"
+    columns = [column_key("metrics", m) for m in COMPARISON_COLUMNS]
+    scatter = {"uuid": "moenerf-psnr-vs-gflops", "type": "SCATTER", "isGenerated": False, "deleted": False,
+               "metricSectionId": section, "runsCountToCompare": 100,
+               "xaxis": {"key": "gflops_per_image", "type": "METRIC"}, "yaxis": {"key": "psnr", "type": "METRIC"}}
+    return {"searchFilter": search_filter, "orderByKey": column_key("metrics", "psnr"), "orderByAsc": False,
+            "selectedColumns": columns,
+            # ag-grid's column state: the metric columns first in this order (the table sorts them by name),
+            # wide enough for a PSNR's digits
+            "columnOrder": columns, "columnWidths": {c: COLUMN_WIDTH for c in columns},
+            "compareRunCharts": [scatter],
+            "compareRunSections": [{"uuid": section, "name": COMPARISON_SECTION, "display": True, "isReordered": False}],
+            "isAccordionReordered": False, "hideEmptyCharts": True}
+
+
+def comparison_view(name: str, search_filter: str, now_ms: int) -> str:
+    """The shared-view tag's value: the envelope the UI's saved views use, around the state's JSON."""
+    value = json.dumps({"name": name, "createdAt": now_ms, "updatedAt": now_ms,
+                        "state": json.dumps(comparison_state(search_filter), separators=(",", ":"))}, separators=(",", ":"))
+    if len(value) > MAX_EXPERIMENT_TAG_LEN:  # the store would refuse it
+        raise ValueError(f"comparison view of {len(value)} characters exceeds MLflow's {MAX_EXPERIMENT_TAG_LEN}")
+    return value
+
+
+def write_comparison_view(tracker: Any, parent_run_id: str, run_ids: list[str] | None = None, name: str | None = None) -> str:
+    """Write (or rewrite) the pipeline run's shared view on the experiment and return its key:
+    at the start its filter is the parent's evaluate children (:func:`evaluate_filter`), at the end
+    exactly ``run_ids`` (cached evaluations are children of an earlier pipeline run)."""
+    import time
+
+    key = share_key(parent_run_id)
+    filt = evaluate_filter(parent_run_id)
+    if run_ids:
+        candidate = runs_filter(run_ids)
+        filt = candidate if len(candidate) < MAX_EXPERIMENT_TAG_LEN // 2 else filt
+    value = comparison_view(name or f"moenerf comparison {parent_run_id[:8]}", filt, int(time.time() * 1000))
+    tracker._retry(tracker.client.set_experiment_tag, tracker.experiment_id, SHARED_VIEW_TAG + key, value)
+    return key
+
+
+def comparison_url(base: str, experiment_id: str, key: str, charts: bool = False) -> str:
+    """The runs page opened on a shared view: the table (or the chart view) of the models."""
+    query = {"workflowType": ML_MODE, SHARE_KEY_PARAM: key, "compareRunsMode": "CHART" if charts else "TABLE"}
+    return f"{base}/#/experiments/{experiment_id}/runs?{_query(query)}"
 
 
 def start_lines(tracking: dict[str, Any] | None, experiment_id: str | None, run_id: str | None,
@@ -86,9 +166,11 @@ def start_lines(tracking: dict[str, Any] | None, experiment_id: str | None, run_
     cmd = ui_command(tracking, port)
     if cmd:
         lines.append(f"MLflow UI:   {cmd}")
-    lines += [f"experiment:  {experiment_url(base, experiment_id)}",
+    key = share_key(run_id)
+    lines += [f"comparison:  {comparison_url(base, experiment_id, key)}",
+              f"charts:      {comparison_url(base, experiment_id, key, charts=True)}",
               f"this run:    {run_url(base, experiment_id, run_id)}",
-              f"evaluations: {evaluations_url(base, experiment_id, run_id)}"]
+              f"experiment:  {experiment_url(base, experiment_id)}"]
     return lines
 
 

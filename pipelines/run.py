@@ -47,11 +47,13 @@ def start_pipeline_run(cfg: dict[str, Any], plan: Plan, tracking: dict[str, Any]
         "moenerf.lambda_aux": plan.meta["lambda_aux"], "moenerf.top_k": ",".join(map(str, plan.meta["top_k"])),
         "moenerf.code_version": plan.meta["code_version"], "moenerf.workdir": str(cfg.get("workdir"))})
     try:
-        from pipelines.links import EXPERIMENT_KIND, EXPERIMENT_KIND_TAG
+        from pipelines.links import EXPERIMENT_KIND, EXPERIMENT_KIND_TAG, write_comparison_view
         from pipelines.parent_run import parent_params
 
         tracker.log_params(run_id, parent_params(cfg))  # the full config: config.json below
         tracker.client.set_experiment_tag(tracker.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
+        # the runs page the printed "comparison" link opens (its evaluate runs, headline columns)
+        write_comparison_view(tracker, run_id, name=f"{run_name or 'pipeline'} ({run_id[:8]})")
         tracker.log_dict(run_id, plan.to_dict(), "plan.json")
         tracker.log_dict(run_id, cfg, "config.json")
         for path in extra_artifacts:

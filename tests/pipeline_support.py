@@ -64,7 +64,9 @@ def fake_evaluate(ctx):
     }
     path = ctx.stage_dir / "results.json"
     path.write_text(json.dumps(results))
-    ctx.log_summary({"psnr": psnr})
+    from pipelines.results import summarize_results
+
+    ctx.log_summary({k: v for k, v in summarize_results(results).items() if v is not None})  # as the real stage logs
     ctx.log_artifact(path)
     return {"files": {"results": path}, "model": ctx.config["model"], "metrics": {"psnr": psnr}}
 

@@ -18,7 +18,9 @@ import pytest
 from pipeline_support import fake_stages, mlflow_template, sqlite_tracking  # noqa: F401  (fixtures)
 
 from pipelines.config import compose_config
-from pipelines.links import compare_url, evaluations_url, experiment_url, run_url, start_lines
+from pipelines.links import (COMPARISON_COLUMNS, SHARE_KEY_PARAM, SHARED_VIEW_TAG, comparison_state, comparison_url, compare_url, evaluate_filter,
+                             experiment_url, run_url, share_key, start_lines)
+from pipelines.results import summarize_results
 from pipelines.run import run_pipeline
 
 
@@ -53,9 +55,23 @@ def test_url_formats():
     route, q = _fragment_query(compare_url("http://h:1", "7", ["a", "b"]))
     assert route == "/compare-runs" and json.loads(q["runs"]) == ["a", "b"] and json.loads(q["experiments"]) == ["7"]
     assert q["workflowType"] == "machine_learning"
-    route, q = _fragment_query(evaluations_url("http://h:1", "7", "p1"))
-    assert route == "/experiments/7/runs" and q["compareRunsMode"] == "CHART" and "'p1'" in q["searchFilter"]
+    route, q = _fragment_query(comparison_url("http://h:1", "7", share_key("p1"), charts=True))
+    assert route == "/experiments/7/runs" and q["compareRunsMode"] == "CHART" and q[SHARE_KEY_PARAM] == "moenerf-p1"
+    # the UI drops a shared view whose URL also carries a search facet (its useSharedViewState)
+    assert not {"searchFilter", "orderByKey", "orderByAsc", "startTime", "lifecycleFilter"} & set(q)
     assert start_lines(None, "7", "p1") == []
+
+
+def test_comparison_columns_are_what_an_evaluate_stage_logs():
+    results = {"metrics": {"psnr": {"mean": 30.0}, "ssim": {"mean": 0.9}, "lpips": {"mean": 0.1}, "gflops_per_image": 1.0,
+                           "nonzero_parameters": 10}, "timings": {"render_seconds_per_image": 0.1},
+               "validation": {"psnr": {"mean": 29.0}}}
+    assert set(COMPARISON_COLUMNS) <= set(summarize_results(results))
+    state = comparison_state("f")
+    assert state["selectedColumns"][:2] == ["metrics.`psnr`", "metrics.`gflops_per_image`"]
+    (chart,) = state["compareRunCharts"]
+    assert chart["type"] == "SCATTER" and chart["metricSectionId"] == state["compareRunSections"][0]["uuid"]
+    assert {chart["xaxis"]["key"], chart["yaxis"]["key"]} <= set(COMPARISON_COLUMNS)
 
 
 @pytest.mark.slow
@@ -66,8 +82,13 @@ def test_printed_links_resolve_through_the_mlflow_ui(tmp_path, fake_stages, mlfl
     cfg["expert"]["capacity_factors"] = [1.0, 2.0]
     said: list[str] = []
     out = run_pipeline(cfg, echo=said.append)
-    lines = {ln.split(":", 1)[0]: ln.split(":", 1)[1].strip() for ln in said if re.match(r"^(MLflow UI|experiment|this run|evaluations):", ln)}
-    assert set(lines) == {"MLflow UI", "experiment", "this run", "evaluations"}, said
+    again: list[str] = []
+    out2 = run_pipeline(copy.deepcopy(cfg), echo=again.append)  # every stage cached: its evaluations belong to the first run
+    assert all(s["cached"] for s in out2["stages"].values())
+    labels = r"^(MLflow UI|comparison|charts|this run|experiment):"
+    lines = {ln.split(":", 1)[0]: ln.split(":", 1)[1].strip() for ln in said if re.match(labels, ln)}
+    assert set(lines) == {"MLflow UI", "comparison", "charts", "this run", "experiment"}, said
+    lines2 = {ln.split(":", 1)[0]: ln.split(":", 1)[1].strip() for ln in again if re.match(labels, ln)}
     assert lines["MLflow UI"] == f"mlflow ui --backend-store-uri {tracking['uri']}"
 
     port = _free_port()
@@ -98,11 +119,31 @@ def test_printed_links_resolve_through_the_mlflow_ui(tmp_path, fake_stages, mlfl
         assert run["info"]["run_name"].startswith("pipeline:")
         tags = {t["key"]: t["value"] for t in run["data"]["tags"]}
         assert "| Metric |" in tags["mlflow.note.content"]
-        # the evaluations link's filter selects exactly the evaluate stages of this run
-        _, q = _fragment_query(lines["evaluations"])
-        found = _post(base, "/api/2.0/mlflow/runs/search", {"experiment_ids": [exp_id], "filter": q["searchFilter"]})["runs"]
+        # the comparison links open the shared view the pipeline wrote on the experiment: its filter selects
+        # exactly this pipeline's evaluate runs (the cached run's too), its columns are metrics they logged
         evaluate = {n: s["run_id"] for n, s in out["stages"].items() if n.startswith("evaluate/")}
-        assert {r["info"]["run_id"] for r in found} == set(evaluate.values()) and evaluate
+        assert evaluate and {n: s["run_id"] for n, s in out2["stages"].items() if n.startswith("evaluate/")} == evaluate
+        exp_tags = {t["key"]: t["value"] for t in exp["tags"]}
+        for printed, pipeline in ((lines, out), (lines2, out2)):
+            for which in ("comparison", "charts"):
+                route, q = _fragment_query(printed[which])
+                assert route == f"/experiments/{exp_id}/runs" and q["workflowType"] == "machine_learning"
+                assert q["compareRunsMode"] == ("CHART" if which == "charts" else "TABLE")
+            key = q[SHARE_KEY_PARAM]
+            envelope = json.loads(exp_tags[SHARED_VIEW_TAG + key])  # the envelope the UI's saved views parse
+            assert isinstance(envelope["name"], str) and isinstance(envelope["createdAt"], int) and pipeline["run_id"][:8] in envelope["name"]
+            state = json.loads(envelope["state"])
+            found = _post(base, "/api/2.0/mlflow/runs/search", {"experiment_ids": [exp_id], "filter": state["searchFilter"],
+                                                                 "order_by": ["metrics.psnr DESC"]})["runs"]
+            assert {r["info"]["run_id"] for r in found} == set(evaluate.values())
+            for r in found:
+                logged = {m["key"] for m in r["data"]["metrics"]}
+                # every column but LPIPS, which is null (not logged) without its weights, as in these fakes
+                assert {c.split("`")[1] for c in state["selectedColumns"]} - {"lpips"} <= logged, (r["info"]["run_name"], logged)
+            assert state["orderByKey"] == "metrics.`psnr`" and state["orderByAsc"] is False
+        # the first run's view at its start (before the run ids are known): its own evaluate children
+        children = _post(base, "/api/2.0/mlflow/runs/search", {"experiment_ids": [exp_id], "filter": evaluate_filter(run_id)})["runs"]
+        assert {r["info"]["run_id"] for r in children} == set(evaluate.values())
         # the compare link of the finished run names the same evaluate runs
         _, q = _fragment_query(tags["moenerf.compare_url"])
         for rid in json.loads(q["runs"]):
