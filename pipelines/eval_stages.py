@@ -75,14 +75,17 @@ def evaluate_stage(ctx: StageContext) -> dict[str, Any]:
     summary = summarize_results(results)
     ctx.log_summary({k: v for k, v in summary.items() if v is not None})
     ctx.log_artifact(ctx.stage_dir / "results.json")
+    image_keys: list[str] = []
     if (ctx.stage_dir / "renders").is_dir():
         ctx.log_artifact(ctx.stage_dir / "renders", "renders")
-        if ctx.tracking and ctx.run_id:  # triptychs and gate legends in MLflow's image grid
+        if ctx.tracking and ctx.run_id:  # truth | prediction | error tiles and gate legends in MLflow's image grid
             from pipelines.images import log_evaluation_images
 
-            log_evaluation_images(Tracker(ctx.tracking).client, ctx.run_id, scene.split(eval_cfg.split), ctx.stage_dir / "renders", field)
+            image_keys = log_evaluation_images(Tracker(ctx.tracking).client, ctx.run_id, scene.split(eval_cfg.split),
+                                               ctx.stage_dir / "renders", field)
+    # image_keys: what the pipeline's comparison view lays out (pipelines.links.comparison_state)
     return {"files": {"results": ctx.stage_dir / "results.json", "renders": ctx.stage_dir / "renders"},
-            "model": cfg["model"], "metrics": summary}
+            "model": cfg["model"], "metrics": summary, "image_keys": image_keys}
 
 
 @register_stage("report")

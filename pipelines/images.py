@@ -1,10 +1,12 @@
 """Pictures an evaluate stage logs with ``MlflowClient.log_image`` (MLflow's image grid).
 
-- ``view/<name>``: ground truth | prediction | error map for a few fixed test views (the first
-  ``VIEWS`` of the split, so every model shows the same views under the same keys and the
-  compare page sets the models side by side).  The error map is |prediction - truth| averaged
-  over RGB on a FIXED scale (0 to ``ERROR_MAX``, inferno), so a brighter map is a worse model
-  whichever runs are compared.
+- ``view/<name>``: ground truth | prediction over error map | its colour scale, a 2x2 tile, for a
+  few fixed test views (the first ``VIEWS`` of the split, so every model shows the same views
+  under the same keys and the image grid sets the models side by side).  The error map is
+  |prediction - truth| averaged over RGB on a FIXED scale (0 to ``ERROR_MAX``, inferno), so a
+  brighter map is a worse model whichever runs are compared; the fourth panel says so.  Square,
+  because MLflow's image cards show a square thumbnail (``log_image`` writes one of at most 256 px
+  a side): a 1x3 row would get a third of it.
 - ``gate/<name>``: a mixture's gate map (``moenerf.moe.visualize``) with a legend that says
   which colour is which expert and at which resolution (its voxel grid).
 """
@@ -18,8 +20,8 @@ import numpy as np
 
 VIEWS = 3
 ERROR_MAX = 0.25  # |error| at which the error map saturates (a fixed scale: maps compare across runs)
-GAP = 2  # white pixels between the three panels
-MIN_HEIGHT = 96  # smaller views are logged enlarged by a whole factor (nearest neighbour)
+GAP = 2  # white pixels between the panels
+MIN_PANEL = 128  # smaller views are logged enlarged by a whole factor (nearest neighbour) to at least this height
 
 
 def error_map(pred: np.ndarray, gt: np.ndarray, vmax: float = ERROR_MAX) -> np.ndarray:
@@ -30,12 +32,54 @@ def error_map(pred: np.ndarray, gt: np.ndarray, vmax: float = ERROR_MAX) -> np.n
     return colormaps["inferno"](np.clip(err / vmax, 0.0, 1.0))[..., :3]
 
 
-def triptych(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
-    """uint8 [H, 3W + 2*GAP, 3]: ground truth | prediction | error map."""
+def scale_bar(width: int) -> np.ndarray:
+    """[1, width, 3] in [0, 1]: the error map's colours from 0 (left) to ``ERROR_MAX`` (right)."""
+    from matplotlib import colormaps
+
+    return colormaps["inferno"](np.linspace(0.0, 1.0, width))[None, :, :3]
+
+
+def scale_panel(height: int, width: int, vmax: float = ERROR_MAX) -> np.ndarray:
+    """[height, width, 3] in [0, 1]: what the tile's panels are and the error map's scale (a bar
+    from 0 to ``vmax``, the same colours as :func:`error_map`)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    size = max(8, height // 11)
+    font = ImageFont.load_default(size=size)
+    im = Image.new("RGB", (width, height), "white")
+    draw = ImageDraw.Draw(im)
+    margin = max(2, width // 16)
+    lines = ["top: truth | prediction", "left: |error|,", "mean over RGB"]
+    y = margin
+    for line in lines:
+        draw.text((margin, y), line, fill="black", font=font)
+        y += int(size * 1.3)
+    y += size // 2
+    bar_h = max(4, height // 8)
+    out = np.asarray(im, dtype=np.float64) / 255.0
+    bar_w = width - 2 * margin
+    out[y : y + bar_h, margin : margin + bar_w] = scale_bar(bar_w)
+    im = Image.fromarray((out * 255).round().astype(np.uint8))
+    draw = ImageDraw.Draw(im)
+    y += bar_h + 2
+    draw.text((margin, y), "0", fill="black", font=font)
+    right = f"{vmax:g}+"
+    draw.text((margin + bar_w - draw.textlength(right, font=font), y), right, fill="black", font=font)
+    return np.asarray(im, dtype=np.float64) / 255.0
+
+
+def tile(gt: np.ndarray, pred: np.ndarray, zoom: int = 1) -> np.ndarray:
+    """uint8 [2*zoom*H + GAP, 2*zoom*W + GAP, 3]: ground truth | prediction over error map | scale,
+    each view enlarged ``zoom`` times (whole pixels)."""
     gt, pred = gt[..., :3].astype(np.float64), pred[..., :3].astype(np.float64)
-    gap = np.ones((gt.shape[0], GAP, 3))
-    row = np.concatenate([gt, gap, pred, gap, error_map(pred, gt)], axis=1)
-    return (np.clip(row, 0, 1) * 255).round().astype(np.uint8)
+    err = error_map(pred, gt)
+    gt, pred, err = (a.repeat(zoom, axis=0).repeat(zoom, axis=1) for a in (gt, pred, err))
+    h, w = gt.shape[:2]
+    col = np.ones((h, GAP, 3))
+    top = np.concatenate([gt, col, pred], axis=1)
+    bottom = np.concatenate([err, col, scale_panel(h, w)], axis=1)
+    out = np.concatenate([top, np.ones((GAP, top.shape[1], 3)), bottom], axis=0)
+    return (np.clip(out, 0, 1) * 255).round().astype(np.uint8)
 
 
 def gate_legend(picture: np.ndarray, labels: list[str], colours: list[tuple[float, float, float]], title: str):
@@ -72,7 +116,7 @@ def _read_png(path: Path) -> np.ndarray:
 
 def log_evaluation_images(client: Any, run_id: str, split: Any, render_dir: Path, field: Any,
                           views: int = VIEWS) -> list[str]:
-    """Log the triptychs (and, for a mixture, the gate maps with a legend) of the first ``views``
+    """Log the tiles (and, for a mixture, the gate maps with a legend) of the first ``views``
     test views whose renders exist; returns the keys logged."""
     import matplotlib.pyplot as plt
 
@@ -83,9 +127,9 @@ def log_evaluation_images(client: Any, run_id: str, split: Any, render_dir: Path
         if not pred_path.is_file():
             continue
         key = f"view/{name}"
-        row = triptych(split.images[i].numpy(), _read_png(pred_path))
-        zoom = max(1, MIN_HEIGHT // row.shape[0])  # tiny test scenes: whole pixels, big enough to see
-        client.log_image(run_id, row.repeat(zoom, axis=0).repeat(zoom, axis=1), key=key, step=0)
+        gt = split.images[i].numpy()
+        zoom = max(1, -(-MIN_PANEL // gt.shape[0]))  # small views: whole pixels, big enough to see
+        client.log_image(run_id, tile(gt, _read_png(pred_path), zoom), key=key, step=0)
         keys.append(key)
         experts = getattr(field, "experts", None)
         if experts is None or getattr(field, "gate", None) is None:  # not a mixture, or the ensemble (G_i = 1/M: no map)

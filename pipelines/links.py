@@ -50,6 +50,7 @@ COMPARISON_COLUMNS = ("psnr", "gflops_per_image", "val_psnr", "ssim", "lpips", "
                       "render_seconds_per_image")
 COLUMN_WIDTH = 120  # pixels
 COMPARISON_SECTION = "Comparison"  # sorts before the image sections (gate, view) and "Model metrics"
+RENDERS_SECTION = "Comparison: renders"  # truth | prediction over error | scale, a column per model
 
 
 def ui_command(tracking: dict[str, Any] | None, port: int = DEFAULT_UI_PORT) -> str | None:
@@ -108,33 +109,58 @@ def runs_filter(run_ids: list[str]) -> str:
     return "attributes.run_id IN (" + ", ".join(f"'{r}'" for r in run_ids) + ")"
 
 
-def comparison_state(search_filter: str) -> dict[str, Any]:
-    """The runs page's state for comparing a pipeline's models (see the module doc)."""
+def _image_card(uuid: str, section: str, keys: list[str]) -> dict[str, Any]:
+    # RunsChartsImageCardConfig; showRunParams off: the card would print every param of every run
+    # (16 for an evaluate stage) above its image, pushing the image out of the card
+    return {"uuid": uuid, "type": "IMAGE", "isGenerated": False, "deleted": False, "metricSectionId": section,
+            "runsCountToCompare": 100, "imageKeys": list(keys), "step": 0, "showRunParams": False}
+
+
+def comparison_state(search_filter: str, image_keys: list[str] = ()) -> dict[str, Any]:
+    """The runs page's state for comparing a pipeline's models (see the module doc).  With the
+    evaluate stages' ``log_image`` keys known (at the end), the chart view also gets one card of
+    every ``view/*`` key, a row per view and a column per model, and the per-key cards the UI would
+    generate, without the params caption."""
     section = f"{COMPARISON_SECTION.lower()}-section"
     columns = [column_key("metrics", m) for m in COMPARISON_COLUMNS]
     scatter = {"uuid": "moenerf-psnr-vs-gflops", "type": "SCATTER", "isGenerated": False, "deleted": False,
                "metricSectionId": section, "runsCountToCompare": 100,
                "xaxis": {"key": "gflops_per_image", "type": "METRIC"}, "yaxis": {"key": "psnr", "type": "METRIC"}}
+    charts = [scatter]
+    sections = [{"uuid": section, "name": COMPARISON_SECTION, "display": True, "isReordered": False}]
+    views = [k for k in image_keys if k.startswith("view/")]
+    if views:
+        renders = f"{section}-renders"
+        charts.append(_image_card("moenerf-renders", renders, views))
+        # one card as wide as the page; each view a row of square thumbnails (at most 256 px)
+        sections.append({"uuid": renders, "name": RENDERS_SECTION, "display": True, "isReordered": False,
+                         "columns": 1, "cardHeight": min(1400, 120 + 280 * len(views))})
+    prefixes = sorted({k.split("/", 1)[0] for k in image_keys if "/" in k})
+    for prefix in prefixes:  # the sections the UI names after a key's prefix ("view", "gate")
+        sections.append({"uuid": f"moenerf-{prefix}-section", "name": prefix, "display": True, "isReordered": False})
+        charts += [_image_card(f"moenerf-image-{k}", f"moenerf-{prefix}-section", [k]) for k in image_keys
+                   if k.split("/", 1)[0] == prefix and views != [k]]  # one view: the renders card is its card
     return {"searchFilter": search_filter, "orderByKey": column_key("metrics", "psnr"), "orderByAsc": False,
             "selectedColumns": columns,
             # ag-grid's column state: the metric columns first in this order (the table sorts them by name),
             # wide enough for a PSNR's digits
             "columnOrder": columns, "columnWidths": {c: COLUMN_WIDTH for c in columns},
-            "compareRunCharts": [scatter],
-            "compareRunSections": [{"uuid": section, "name": COMPARISON_SECTION, "display": True, "isReordered": False}],
+            "compareRunCharts": charts, "compareRunSections": sections,
             "isAccordionReordered": False, "hideEmptyCharts": True}
 
 
-def comparison_view(name: str, search_filter: str, now_ms: int) -> str:
+def comparison_view(name: str, search_filter: str, now_ms: int, image_keys: list[str] = ()) -> str:
     """The shared-view tag's value: the envelope the UI's saved views use, around the state's JSON."""
+    state = comparison_state(search_filter, image_keys)
     value = json.dumps({"name": name, "createdAt": now_ms, "updatedAt": now_ms,
-                        "state": json.dumps(comparison_state(search_filter), separators=(",", ":"))}, separators=(",", ":"))
+                        "state": json.dumps(state, separators=(",", ":"))}, separators=(",", ":"))
     if len(value) > MAX_EXPERIMENT_TAG_LEN:  # the store would refuse it
         raise ValueError(f"comparison view of {len(value)} characters exceeds MLflow's {MAX_EXPERIMENT_TAG_LEN}")
     return value
 
 
-def write_comparison_view(tracker: Any, parent_run_id: str, run_ids: list[str] | None = None, name: str | None = None) -> str:
+def write_comparison_view(tracker: Any, parent_run_id: str, run_ids: list[str] | None = None, name: str | None = None,
+                          image_keys: list[str] = ()) -> str:
     """Write (or rewrite) the pipeline run's shared view on the experiment and return its key:
     at the start its filter is the parent's evaluate children (:func:`evaluate_filter`), at the end
     exactly ``run_ids`` (cached evaluations are children of an earlier pipeline run)."""
@@ -145,7 +171,7 @@ def write_comparison_view(tracker: Any, parent_run_id: str, run_ids: list[str] |
     if run_ids:
         candidate = runs_filter(run_ids)
         filt = candidate if len(candidate) < MAX_EXPERIMENT_TAG_LEN // 2 else filt
-    value = comparison_view(name or f"moenerf comparison {parent_run_id[:8]}", filt, int(time.time() * 1000))
+    value = comparison_view(name or f"moenerf comparison {parent_run_id[:8]}", filt, int(time.time() * 1000), image_keys)
     tracker._retry(tracker.client.set_experiment_tag, tracker.experiment_id, SHARED_VIEW_TAG + key, value)
     return key
 
@@ -172,6 +198,16 @@ def start_lines(tracking: dict[str, Any] | None, experiment_id: str | None, run_
               f"this run:    {run_url(base, experiment_id, run_id)}",
               f"experiment:  {experiment_url(base, experiment_id)}"]
     return lines
+
+
+def evaluate_image_keys(outputs: dict[str, dict[str, Any]]) -> list[str]:
+    """The ``log_image`` keys of this pipeline's evaluate stages, first seen first (each model logs
+    the same view keys; only mixtures log gate maps)."""
+    keys: dict[str, None] = {}
+    for name, o in outputs.items():
+        if name.startswith("evaluate/"):
+            keys.update(dict.fromkeys(o.get("image_keys") or []))
+    return list(keys)
 
 
 def evaluate_run_ids(outputs: dict[str, dict[str, Any]]) -> list[str]:

@@ -59,7 +59,7 @@ def description(report_markdown_table: str, links: list[str]) -> str:
 def finish_parent(tracker: Any, run_id: str, models: list[dict[str, Any]], outputs: dict[str, dict[str, Any]]) -> None:
     """On success: the headline metrics and the description with the report's table and the
     compare link of the evaluate runs (the per-model metrics are logged by the caller)."""
-    from pipelines.links import compare_url, evaluate_run_ids, ui_base, write_comparison_view
+    from pipelines.links import compare_url, evaluate_image_keys, evaluate_run_ids, ui_base, write_comparison_view
     from pipelines.report import table_markdown
 
     tracker.log_metrics(run_id, headline_metrics(models))
@@ -67,7 +67,7 @@ def finish_parent(tracker: Any, run_id: str, models: list[dict[str, Any]], outpu
     base, ids = ui_base(tracker.tracking), evaluate_run_ids(outputs)
     if ids:  # the shared view now lists exactly the evaluations, the cached ones too
         name = tracker.client.get_run(run_id).info.run_name
-        write_comparison_view(tracker, run_id, ids, name=f"{name} ({run_id[:8]})")
+        write_comparison_view(tracker, run_id, ids, name=f"{name} ({run_id[:8]})", image_keys=evaluate_image_keys(outputs))
     if base and ids:
         url = compare_url(base, tracker.experiment_id, ids)
         links.append(f"[compare the evaluations]({url})")

@@ -72,6 +72,16 @@ def test_comparison_columns_are_what_an_evaluate_stage_logs():
     (chart,) = state["compareRunCharts"]
     assert chart["type"] == "SCATTER" and chart["metricSectionId"] == state["compareRunSections"][0]["uuid"]
     assert {chart["xaxis"]["key"], chart["yaxis"]["key"]} <= set(COMPARISON_COLUMNS)
+    # with the image keys: one card of every view (a row each, a column per model), and a card per
+    # key in the section the UI names after its prefix, none with the params caption
+    state = comparison_state("f", ["view/a", "view/b", "gate/a"])
+    cards = {tuple(c.get("imageKeys", ())): c for c in state["compareRunCharts"] if c["type"] == "IMAGE"}
+    assert set(cards) == {("view/a", "view/b"), ("view/a",), ("view/b",), ("gate/a",)}
+    sections = {s["uuid"]: s for s in state["compareRunSections"]}
+    assert all(c["metricSectionId"] in sections and c["showRunParams"] is False for c in cards.values())
+    assert sections[cards[("view/a", "view/b")]["metricSectionId"]]["columns"] == 1
+    assert [sections[cards[(k,)]["metricSectionId"]]["name"] for k in ("view/a", "gate/a")] == ["view", "gate"]
+    assert len({c["uuid"] for c in state["compareRunCharts"]}) == len(state["compareRunCharts"])
 
 
 @pytest.mark.slow
