@@ -225,3 +225,14 @@ def final_compare_url(summary: dict[str, Any], port: int = DEFAULT_UI_PORT) -> s
     if not base or not ids:
         return None
     return compare_url(base, Tracker(summary["tracking"]).experiment_id, ids)
+
+
+def final_comparison_url(summary: dict[str, Any], port: int = DEFAULT_UI_PORT) -> str | None:
+    """The ``comparison`` link of a finished pipeline (the one it printed at its start; its view now
+    lists exactly the evaluate runs and their renders)."""
+    from pipelines.tracking import Tracker
+
+    base = ui_base(summary.get("tracking"), port)
+    if not base or not summary.get("run_id"):
+        return None
+    return comparison_url(base, Tracker(summary["tracking"]).experiment_id, share_key(summary["run_id"]))

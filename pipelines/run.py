@@ -283,7 +283,7 @@ def _hydra_main():
         from omegaconf import OmegaConf
 
         from pipelines.report import summary_text
-        from pipelines.links import final_compare_url
+        from pipelines.links import final_compare_url, final_comparison_url
         from pipelines.tracking import local_ui_hint
 
         hc = HydraConfig.get()
@@ -326,6 +326,7 @@ def _hydra_main():
         print(f"report: {summary['report_files'].get('report')}")
         if summary["run_id"]:
             print(f"MLflow run {summary['run_id']} in {summary['tracking']['uri']}   (open: {local_ui_hint(summary['tracking'])})")
+            print(f"comparison: {final_comparison_url(summary)}")  # the models side by side (runs table, shared view)
             print(f"compare the evaluations: {final_compare_url(summary)}")
         return objective(summary["models"])
 

@@ -19,7 +19,7 @@ from pipeline_support import fake_stages, mlflow_template, sqlite_tracking  # no
 
 from pipelines.config import compose_config
 from pipelines.links import (COMPARISON_COLUMNS, SHARE_KEY_PARAM, SHARED_VIEW_TAG, comparison_state, comparison_url, compare_url, evaluate_filter,
-                             experiment_url, run_url, share_key, start_lines)
+                             experiment_url, final_comparison_url, run_url, share_key, start_lines)
 from pipelines.results import summarize_results
 from pipelines.run import run_pipeline
 
@@ -99,6 +99,7 @@ def test_printed_links_resolve_through_the_mlflow_ui(tmp_path, fake_stages, mlfl
     lines = {ln.split(":", 1)[0]: ln.split(":", 1)[1].strip() for ln in said if re.match(labels, ln)}
     assert set(lines) == {"MLflow UI", "comparison", "charts", "this run", "experiment"}, said
     lines2 = {ln.split(":", 1)[0]: ln.split(":", 1)[1].strip() for ln in again if re.match(labels, ln)}
+    assert final_comparison_url(out) == lines["comparison"] and final_comparison_url(out2) == lines2["comparison"]
     assert lines["MLflow UI"] == f"mlflow ui --backend-store-uri {tracking['uri']}"
 
     port = _free_port()
