@@ -19,17 +19,27 @@ Timings are the median of ``--repeats`` runs after a warm-up.  On a machine shar
 other work the medians still move by tens of percent from run to run; compare families
 within one run, and read the ceiling ratio (measured in the same run) rather than raw rates.
 
+``--baseline REV`` measures a git revision's code beside the working tree's, in the same run:
+the revision's ``moenerf`` is exported to a temporary folder (``git archive``), and each family
+is measured ``--rounds`` times alternately with each code (a process each), keeping each one's
+best median, so a change's speed-up is a ratio of two figures taken under the same conditions
+(the ``x baseline`` columns).  The batch, the kwargs and the seeds are the same for both.
+
     .venv/bin/python bench/bench_families.py                       # 4096 rays x 64 samples, 2 threads
     .venv/bin/python bench/bench_families.py --source conf --match dense
     .venv/bin/python bench/bench_families.py --rays 1024 --families tensorf,hash --repeats 5
+    .venv/bin/python bench/bench_families.py --baseline b92d05b --threads 1
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import shutil
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -154,11 +164,41 @@ def measure_family(family: str, kwargs: dict, rays: int, samples: int, repeats: 
     }
 
 
-def _child(queue, *args) -> None:
+def _child(queue, code_root, *args) -> None:
+    if code_root:  # another revision's moenerf, ahead of the working tree's
+        sys.path.insert(0, code_root)
     try:
         queue.put(measure_family(*args))
     except Exception as e:  # report, do not hang the parent
         queue.put({"family": args[0], "error": f"{type(e).__name__}: {e}"})
+
+
+def export_revision(rev: str) -> str:
+    """The ``moenerf`` package of git revision ``rev`` in a temporary folder; its path."""
+    repo = Path(__file__).resolve().parents[1]
+    out = tempfile.mkdtemp(prefix="moenerf-baseline-")
+    try:
+        archive = subprocess.run(["git", "-C", str(repo), "archive", rev, "moenerf"], check=True, capture_output=True).stdout
+    except subprocess.CalledProcessError as e:
+        shutil.rmtree(out, ignore_errors=True)
+        raise SystemExit(f"--baseline {rev}: git archive failed: {e.stderr.decode().strip()}") from None
+    subprocess.run(["tar", "-x", "-C", out], input=archive, check=True)
+    return out
+
+
+def run_child(ctx, code_root: str, *args) -> dict:
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_child, args=(queue, code_root, *args))
+    proc.start()
+    row = queue.get()
+    proc.join()
+    return row
+
+
+def best(rows: list[dict]) -> dict:
+    """Of several measurements of one family, the one with the highest train rate (least disturbed)."""
+    ok = [r for r in rows if "error" not in r]
+    return max(ok, key=lambda r: r["train samples/s"]) if ok else rows[0]
 
 
 def main() -> None:
@@ -171,6 +211,8 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=64)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--baseline", default="", help="a git revision to measure beside the working tree (e.g. a commit of main)")
+    p.add_argument("--rounds", type=int, default=2, help="with --baseline: alternations of the two codes per family")
     args = p.parse_args()
 
     from moenerf.fields import families
@@ -188,25 +230,42 @@ def main() -> None:
         target = build(args.match, field_kwargs(args.match, args.source)).num_parameters()
         all_kwargs = {f: matched_kwargs(f, kw, target) for f, kw in all_kwargs.items()}
 
+    baseline_root = export_revision(args.baseline) if args.baseline else ""  # a bad revision fails first
     torch.set_num_threads(args.threads)
     ceiling_before = matmul_ceiling_gflops()
     ctx = mp.get_context("spawn")
-    rows = []
-    for family in wanted:
-        queue = ctx.Queue()
-        proc = ctx.Process(target=_child, args=(queue, family, all_kwargs[family], args.rays, args.samples, args.repeats, args.threads))
-        proc.start()
-        rows.append(queue.get())
-        proc.join()
+    rows, base_rows = [], []
+    try:
+        for family in wanted:
+            child_args = (family, all_kwargs[family], args.rays, args.samples, args.repeats, args.threads)
+            if not baseline_root:
+                rows.append(run_child(ctx, "", *child_args))
+                continue
+            mine, theirs = [], []
+            for _ in range(max(1, args.rounds)):
+                mine.append(run_child(ctx, "", *child_args))
+                theirs.append(run_child(ctx, baseline_root, *child_args))
+            rows.append(best(mine))
+            base_rows.append(best(theirs))
+    finally:
+        if baseline_root:
+            shutil.rmtree(baseline_root, ignore_errors=True)
     ceiling = max(ceiling_before, matmul_ceiling_gflops())
-    for r in rows:
+    for r in rows + base_rows:
         if "error" not in r:
             r["train / ceiling"] = r["train GFLOP/s"] / ceiling
             r["render / ceiling"] = r["render GFLOP/s"] / ceiling
+    for r, b in zip(rows, base_rows):
+        if "error" not in r and "error" not in b:
+            r["train x baseline"] = r["train samples/s"] / b["train samples/s"]
+            r["render x baseline"] = r["render samples/s"] / b["render samples/s"]
     print(f"{args.rays} rays x {args.samples} samples = {args.rays * args.samples:,} points per batch, "
           f"{args.threads} threads, kwargs from {args.source}{', matched to ' + args.match if args.match else ''}; "
           f"float32 matmul ceiling {ceiling:.1f} GFLOP/s (best of before/after)")
-    print_table(rows, "families side by side (median of %d)" % args.repeats)
+    print_table(rows, "families side by side (median of %d%s)" % (
+        args.repeats, f", best of {args.rounds} rounds alternated with {args.baseline}" if args.baseline else ""))
+    if base_rows:
+        print_table(base_rows, f"the same at {args.baseline}")
     for family in wanted:
         kw = {k: v for k, v in all_kwargs[family].items() if k != "aabb"}
         print(f"  {family}: {kw or 'constructor defaults'}")
