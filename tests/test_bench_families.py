@@ -29,6 +29,7 @@ def test_the_bench_measures_a_revision_beside_the_working_tree():
     assert 0.05 < value < 20
 
 
+@pytest.mark.slow  # imports torch in a subprocess: ~5 s
 def test_an_unknown_revision_is_one_clear_line():
     out = subprocess.run(
         [sys.executable, "bench/bench_families.py", "--families", "dense", "--baseline", "no-such-rev", "--rays", "8",
