@@ -60,6 +60,17 @@ def proc_memory(pid: int) -> dict[str, float]:
     return out
 
 
+def proc_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds a process has used (Linux /proc; nan when unreadable)."""
+    import os
+
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def start_server(args, tmp: Path):
     from service.testing import Proc, free_port, service_env, start_api
 
@@ -153,31 +164,47 @@ async def run_clients(args, base: str) -> dict:
             "listed": listed, "wall": wall, "transport_retries": transport_retries}
 
 
-def warm_up(args, base: str) -> tuple[float, str]:
-    """One submission before the clock starts (not counted): the API composes the presets'
-    config-group choices at startup, in the background; this waits for that."""
+WARM_PRESETS = ([], ["experiment=tiny"], ["experiment=quick"], ["experiment=paper"])  # service.planning.Planner.PRESETS
+
+
+def warm_up(args, base: str) -> tuple[float, list[str]]:
+    """Submissions before the clock starts (not counted): the API composes the presets'
+    config-group choices at startup, in a background thread; one submission of each preset
+    (and of the measured overrides) waits for its composition, so none runs during the load."""
     import httpx
 
     t0 = time.perf_counter()
-    # a seed none of the measured submissions uses (seeds must be >= 0)
-    body = {"overrides": list(args.overrides) + [f"seed={args.distinct + 10**6}"], "name": "warm-up"}
-    r = httpx.post(f"{base}/jobs", json=body, headers={"Authorization": f"Bearer {args.token}"}, timeout=300)
-    r.raise_for_status()
-    return time.perf_counter() - t0, r.json()["id"]
+    ids = []
+    presets = [list(args.overrides)] + ([list(p) for p in WARM_PRESETS] if args.planner == "real" else [])
+    with httpx.Client(timeout=300, headers={"Authorization": f"Bearer {args.token}"}) as client:
+        for index, overrides in enumerate(presets):
+            # seeds none of the measured submissions uses (seeds must be >= 0)
+            body = {"overrides": overrides + [f"seed={args.distinct + 10**6 + index}"], "name": "warm-up"}
+            r = client.post(f"{base}/jobs", json=body)
+            r.raise_for_status()
+            ids.append(r.json()["id"])
+    return time.perf_counter() - t0, ids
 
 
 def sweep_refusal(args, base: str, pid: int | None, repeats: int = 5) -> dict:
-    """A sweep of 10^9 points (three range(0,1000) axes): its latency and the API's RSS around it."""
+    """A sweep of 10^9 points (three range(0,1000) axes): its latency and the API's RSS around it.
+
+    Timed on an open keep-alive connection, from sending the request to reading the answer:
+    ``httpx.post`` builds a client (and its SSL context, ~100-200 ms here) on every call,
+    which once made this look slow."""
     import httpx
 
     body = {"overrides": ["train.pretrain.steps=range(0,1000)", "moe.lambda_aux=range(0,1000)", "seed=range(0,1000)"]}
+    headers = {"Authorization": f"Bearer {args.token}"}
     before = proc_memory(pid) if pid else {}
     times, codes = [], set()
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        r = httpx.post(f"{base}/sweeps", json=body, headers={"Authorization": f"Bearer {args.token}"}, timeout=60)
-        times.append(time.perf_counter() - t0)
-        codes.add(r.status_code)
+    with httpx.Client(timeout=60) as client:
+        client.get(f"{base}/health").raise_for_status()  # the connection, opened before the clock
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            r = client.post(f"{base}/sweeps", json=body, headers=headers)
+            times.append(time.perf_counter() - t0)
+            codes.add(r.status_code)
     after = proc_memory(pid) if pid else {}
     return {"times": times, "codes": codes, "before": before, "after": after}
 
@@ -210,10 +237,12 @@ def main() -> int:
         else:
             proc, base = start_server(args, tmp)
             pid = proc.pid
-        warm, warm_id = warm_up(args, base)
+        warm, warm_ids = warm_up(args, base)
         refusal = sweep_refusal(args, base, pid)
         before = proc_memory(pid) if pid else {}
+        cpu0, own0 = (proc_cpu_seconds(pid) if pid else float("nan")), time.process_time()
         res = asyncio.run(run_clients(args, base))
+        cpu1, own1 = (proc_cpu_seconds(pid) if pid else float("nan")), time.process_time()
         after = proc_memory(pid) if pid else {}
     finally:
         if proc is not None:
@@ -221,7 +250,7 @@ def main() -> int:
         shutil.rmtree(tmp, ignore_errors=True)
 
     first, retried = res["first"], res["retried"]
-    res["listed"] = [j for j in res["listed"] if j != warm_id]
+    res["listed"] = [j for j in res["listed"] if j not in warm_ids]
     ids = list(res["by_key"].values())
     unique_ids = set(ids)
     exactly_one = (len(unique_ids) == len(ids) and res["mismatched"] == 0
@@ -232,13 +261,17 @@ def main() -> int:
           f"errors: {res['errors'] or 'none'}; resent after a dropped connection: {res['transport_retries']}")
     print(f"  submit latency       : p50 {percentile(first, 50) * 1000:.0f} ms, p99 {percentile(first, 99) * 1000:.0f} ms, "
           f"max {max(first, default=float('nan')) * 1000:.0f} ms, mean {statistics.fmean(first) * 1000 if first else float('nan'):.0f} ms")
+    sent = len(first) + len(retried)
+    if sent:
+        print(f"  CPU per request      : API {(cpu1 - cpu0) / sent * 1000:.1f} ms, these clients "
+              f"{(own1 - own0) / sent * 1000:.1f} ms ({sent} requests, retries included)")
     if retried:
         print(f"  retry (same key)     : {len(retried)} retries, p50 {percentile(retried, 50) * 1000:.0f} ms, "
               f"p99 {percentile(retried, 99) * 1000:.0f} ms, returned a different job: {res['mismatched']}")
     listed = len(res["listed"])
     print(f"  jobs in the store    : {listed} for {len(ids)} idempotency keys; duplicates: {len(ids) - len(unique_ids)}"
           f" -> each submission created exactly one job: {'yes' if exactly_one else 'NO'}")
-    print(f"  warm-up submission   : {warm:.2f} s (not counted; waits for the presets' composition at startup)")
+    print(f"  warm-up submissions  : {len(warm_ids)} in {warm:.2f} s (not counted; wait for the presets' composition at startup)")
     times = refusal["times"]
     print(f"  10^9-point sweep     : answered {sorted(refusal['codes'])} in {min(times) * 1000:.1f}-{max(times) * 1000:.1f} ms "
           f"({len(times)} tries); API RSS {refusal['before'].get('VmRSS', float('nan')):.1f} -> "

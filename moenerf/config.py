@@ -73,6 +73,13 @@ def _type_hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
+@functools.lru_cache(maxsize=None)
+def _fields_by_name(cls: type) -> dict[str, dataclasses.Field]:
+    """A config class's fields by name, once (``check_fields`` looks up each field's metadata)."""
+    return {f.name: f for f in fields(cls)}
+
+
+@functools.lru_cache(maxsize=None)
 def field_type(cls: type, name: str) -> tuple[type, bool]:
     """(base type, whether None is allowed) of a config field: ``int | None`` -> (int, True)."""
     hint = _type_hints(cls)[name]
@@ -85,7 +92,7 @@ def field_type(cls: type, name: str) -> tuple[type, bool]:
 
 def describe(cls: type, name: str) -> str:
     """What a field allows, in words: "an integer >= 1", "a number in (0, 1]", "one of a, b"."""
-    f = {f.name: f for f in fields(cls)}[name]
+    f = _fields_by_name(cls)[name]
     meta = f.metadata
     base, nullable = field_type(cls, name)
     if meta.get("choices"):
@@ -111,7 +118,7 @@ def _num(v: float) -> str:
 def check_value(cls: type, name: str, value: Any) -> Any:
     """``value`` checked against field ``name`` of ``cls``; returns it normalised (an int
     given for a float field becomes a float).  Raises :class:`ConfigError`."""
-    f = {f.name: f for f in fields(cls)}[name]
+    f = _fields_by_name(cls)[name]
     meta = f.metadata
     base, nullable = field_type(cls, name)
 

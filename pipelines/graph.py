@@ -151,11 +151,13 @@ def model_label_for_k(k: int) -> str:
     return f"top{k}"
 
 
-def build_plan(cfg: dict[str, Any], *, validated: bool = False) -> Plan:
+def build_plan(cfg: dict[str, Any], *, validated: bool = False, lpips_key: dict[str, Any] | None = None) -> Plan:
     """The stages a composed config (``pipelines.config.compose_config``) asks for.  The config
     is validated and normalised first (idempotent), so a JSON request's dict works too;
     ``validated=True`` says ``cfg`` is already :func:`validate`'s result (what
-    ``compose_config`` returns) and skips the second pass, which is most of a plan's cost."""
+    ``compose_config`` returns) and skips the second pass, which is most of a plan's cost.
+    ``lpips_key``: ``lpips_weights_fingerprint(eval.lpips_weights)`` when the caller has it
+    at hand (the API, which looks for the weights' files at most once a second)."""
     from pipelines.config import moe_stage_options, validate
 
     cfg = cfg if validated else validate(cfg)
@@ -255,7 +257,8 @@ def build_plan(cfg: dict[str, Any], *, validated: bool = False) -> Plan:
     eval_cfg = _no_none({k: v for k, v in cfg["eval"].items() if k != "experts"})
     # which LPIPS weights a score would use (or none): an evaluation recorded with lpips null
     # runs again once weights are installed, and other weights give another key
-    lpips_key = lpips_weights_fingerprint(eval_cfg.get("lpips_weights"))
+    if lpips_key is None:
+        lpips_key = lpips_weights_fingerprint(eval_cfg.get("lpips_weights"))
     models: list[dict[str, Any]] = []
     if cfg["eval"].get("experts", True):
         for i, name in enumerate(experts):

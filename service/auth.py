@@ -110,7 +110,7 @@ BEARER = HTTPBearer(auto_error=False, scheme_name="bearer",
                     description="a token of MOENERF_API_TOKENS (embedded mode: the file .moenerf-service/api-token)")
 
 
-def require_principal(request: Request, _declared: HTTPAuthorizationCredentials | None = Depends(BEARER)) -> Principal:
+async def require_principal(request: Request, _declared: HTTPAuthorizationCredentials | None = Depends(BEARER)) -> Principal:
     """FastAPI dependency: the caller, or 401.  (``_declared`` puts the bearer scheme in the
     OpenAPI document, so /docs's Authorize button works; the header is parsed here.)"""
     registry: TokenRegistry = request.app.state.tokens

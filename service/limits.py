@@ -82,7 +82,11 @@ def check_body(body: dict[str, Any]) -> None:
             check_string(leaf, where or "body")
 
 
+@functools.lru_cache(maxsize=4096)
 def _cap(key: str) -> tuple[int, int] | None:
+    """The (least, most) of the first cap whose pattern matches ``key`` (an index ``[i]`` at
+    its end dropped), or None; memoised, config keys are few."""
+    key = re.sub(r"\[\d+\]$", "", key)
     for pattern, lo, hi in CAPS:
         if pattern.search(key):
             return lo, hi
@@ -94,7 +98,7 @@ def check_number(key: str, value: Any) -> None:
         return
     if isinstance(value, float) and not math.isfinite(value):
         raise RequestInvalid(key, f"must be a finite number, not {value}")
-    cap = _cap(re.sub(r"\[\d+\]$", "", key))
+    cap = _cap(key)
     if cap is not None:
         lo, hi = cap
         if not lo <= value <= hi:
@@ -106,10 +110,10 @@ def check_number(key: str, value: Any) -> None:
 def check_override_values(overrides: list[str]) -> None:
     """Caps and finiteness of the values a request sets, before composition (which would
     act on them: ``moe.num_experts=1000000`` overflows the capacity factors)."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from service.overrides import parse_overrides
 
     try:
-        parsed = OverridesParser.create().parse_overrides([str(o) for o in overrides])
+        parsed = parse_overrides([str(o) for o in overrides])
     except Exception as exc:  # noqa: BLE001 - the parser names the bad token
         raise RequestInvalid("overrides", str(exc).strip().splitlines()[0]) from None
     for item in parsed:
@@ -120,6 +124,7 @@ def check_override_values(overrides: list[str]) -> None:
             check_number(where, leaf)
 
 
+@functools.lru_cache(maxsize=16)
 def family_kwargs(family: str) -> set[str] | None:
     """The constructor arguments of an expert family's class (its ``__init__`` signature, less
     ``self`` and the scene box the pipeline adds), or None for a family the core does not list.
@@ -128,7 +133,8 @@ def family_kwargs(family: str) -> set[str] | None:
     the family's module would -- so it is the same set :func:`moenerf.fields.expert_options`
     reads from the live signature (``tests/test_service_validation.py`` compares them), and
     an option the constructor takes but ``conf/expert/<family>.yaml`` does not list
-    (``sampling_resolution``, ``lr_table`` of the hash family) is allowed."""
+    (``sampling_resolution``, ``lr_table`` of the hash family) is allowed.  Read once a
+    process, as the stage keys' code version is (``pipelines.code_version``)."""
     from importlib import resources
 
     from moenerf.registry import FAMILIES, family_target
@@ -161,15 +167,42 @@ def _set_by_request(key: str, overrides: list[str]) -> bool:
     return any(str(o).lstrip("+~").split("=", 1)[0] == key for o in overrides)
 
 
+_SERVER_OWNED = ("hydra", "workdir", "scene.")
+
+
+def _check_leaf(where: str, leaf: Any) -> None:
+    """check_config's check of one leaf (or key) of the composed config, not under one of the
+    server's own keys (a scene spec's numbers are the scene's)."""
+    if isinstance(leaf, str):
+        check_string(leaf, where)
+    else:
+        check_number(where, leaf)
+
+
 def check_config(cfg: dict[str, Any], overrides: list[str] = ()) -> None:
     """Finite numbers, caps, known expert options and a safe experiment name; ``overrides``
     (what the request set) only word the message of an expert option a preset set."""
-    for where, leaf in _walk(cfg, ""):
-        if where.startswith(("hydra", "workdir", "scene.")):
-            continue  # the server's own keys; a scene spec's numbers are the scene's
-        check_number(where, leaf)
-        if isinstance(leaf, str):
-            check_string(leaf, where)
+    # _walk's traversal (the same order, so the same field is named first), inlined: the
+    # generator cost more than the checks on a composed config's ~430 nodes, half of them the
+    # scene spec's, which only the depth bound applies to (``quiet``: a path under one of the
+    # server's own keys, as every path below it is)
+    stack: list[tuple[Any, str, int, bool]] = [(cfg, "", 0, False)]
+    while stack:
+        item, where, level, quiet = stack.pop()
+        if level > MAX_DEPTH:
+            raise RequestInvalid(where or "body", f"nested more than {MAX_DEPTH} levels deep")
+        if isinstance(item, dict):
+            for key, sub in item.items():
+                path = f"{where}.{key}" if where else str(key)
+                below = quiet or path.startswith(_SERVER_OWNED)
+                if not below:
+                    _check_leaf(path, key)
+                stack.append((sub, path, level + 1, below))
+        elif isinstance(item, (list, tuple)):
+            for index, sub in enumerate(item):
+                stack.append((sub, f"{where}[{index}]", level + 1, quiet))
+        elif not quiet:
+            _check_leaf(where, item)
     expert = cfg.get("expert") or {}
     family = str(expert.get("family", ""))
     known = family_kwargs(family)
@@ -217,7 +250,7 @@ def override_axis_length(override: Any) -> int:
 def sweep_size(overrides: list[str], grid: dict[str, list[Any]], cap: int) -> int:
     """Jobs in the sweep: the product of the axes' lengths; 422 above ``cap`` (checked as the
     product grows, so no intermediate number is large either)."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from service.overrides import parse_overrides
 
     total = 1
     for key, values in grid.items():
@@ -225,7 +258,7 @@ def sweep_size(overrides: list[str], grid: dict[str, list[Any]], cap: int) -> in
         if total > cap:
             raise RequestInvalid("grid", f"more than {cap} jobs (at most {cap} per sweep)")
     try:
-        parsed = OverridesParser.create().parse_overrides([str(o) for o in overrides])
+        parsed = parse_overrides([str(o) for o in overrides])
     except Exception as exc:  # noqa: BLE001 - the parser names the bad token
         raise RequestInvalid("overrides", str(exc).strip().splitlines()[0]) from None
     for item in parsed:

@@ -146,11 +146,75 @@ def resolve_dataset(data_root: Path, name: str, field: str = "dataset") -> Path:
     return target
 
 
-def reject_sweep_syntax(overrides: list[str]) -> None:
+# ---- parsing (Hydra's grammar, memoised) -----------------------------------------------------------
+
+_SIMPLE_OVERRIDE = re.compile(r"^(\+\+|\+)?([A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*)=(.+)$")
+_INT = re.compile(r"^[+-]?(?:0|[1-9][0-9]*)$")
+_FLOAT = re.compile(r"^[+-]?(?:(?:(?:0|[1-9][0-9]*)\.[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|(?:0|[1-9][0-9]*)[eE][+-]?[0-9]+)$")
+_ID = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_WORDS = {"true": True, "false": False, "null": None}
+_PARSED: dict[str, Any] = {}
+_PARSED_SIZE = 4096
+
+
+def _simple_override(text: str) -> Any:
+    """The Override Hydra's parser makes of ``key=value`` with a plain int, float, bool, null or
+    bare word as value (what nearly every request sends), built directly: the ANTLR parse is
+    ~0.4 ms an override.  Anything else -> None (Hydra's parser decides).
+    ``tests/test_service_composition.py`` compares the two on a varied list."""
+    from hydra.core.override_parser.types import Override, OverrideType, ValueType
+
+    m = _SIMPLE_OVERRIDE.match(text)
+    if m is None:
+        return None
+    prefix, key, raw = m.groups()
+    value: Any
+    if _INT.match(raw):
+        value = int(raw)
+    elif _FLOAT.match(raw):
+        value = float(raw)
+    elif _ID.match(raw):
+        lowered = raw.lower()
+        if lowered in _WORDS:
+            value = _WORDS[lowered]
+        elif lowered in ("inf", "nan"):
+            return None
+        else:
+            value = raw
+    else:
+        return None
+    kind = {None: OverrideType.CHANGE, "+": OverrideType.ADD, "++": OverrideType.FORCE_ADD}[prefix]
+    return Override(type=kind, key_or_group=key, value_type=ValueType.ELEMENT, _value=value, package=None,
+                    input_line=text)
+
+
+def parse_overrides(overrides: list[str]) -> list[Any]:
+    """Hydra's ``OverridesParser.parse_overrides``, memoised per override string (a request's
+    overrides are parsed by several checks, and ``experiment=tiny`` or the server's own
+    overrides recur in every request).  The Override objects are shared: read them only.
+    Raises what Hydra's parser raises for a bad override."""
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
+    out = []
+    parser = None
+    for text in overrides:
+        text = str(text)
+        hit = _PARSED.get(text)
+        if hit is None:
+            hit = _simple_override(text)
+            if hit is None:
+                parser = parser or OverridesParser.create()
+                hit = parser.parse_overrides([text])[0]
+            if len(_PARSED) >= _PARSED_SIZE:
+                _PARSED.clear()  # a crude bound: misses only cost a parse
+            _PARSED[text] = hit
+        out.append(hit)
+    return out
+
+
+def reject_sweep_syntax(overrides: list[str]) -> None:
     try:
-        parsed = OverridesParser.create().parse_overrides(overrides)
+        parsed = parse_overrides(overrides)
     except Exception as exc:  # noqa: BLE001 - the parser names the bad token
         raise RequestInvalid("overrides", str(exc).strip().splitlines()[0]) from None
     for item in parsed:

@@ -9,8 +9,8 @@ reason (-> HTTP 422), raised before anything is stored.
 
 from __future__ import annotations
 
-import copy
 import itertools
+import json
 import math
 import threading
 import time
@@ -18,6 +18,7 @@ from collections import OrderedDict
 from concurrent.futures import Future
 from typing import Any
 
+from pipelines.config.validation import plain_copy
 from service.composition import Composer
 from service.errors import RequestInvalid
 from service.limits import check_body, check_config, check_override_values, sweep_size
@@ -53,6 +54,7 @@ class Planner:
         self._cache_lock = threading.Lock()
         self._scenes: tuple[tuple, list[dict[str, Any]]] | None = None
         self._fingerprint: tuple[float, tuple] | None = None
+        self._lpips: dict[Any, tuple[float, dict[str, Any]]] = {}
         self.composer = Composer(settings.conf_dir)
 
     FINGERPRINT_SECONDS = 1.0  # how stale the conf/ folder's fingerprint may be
@@ -69,6 +71,19 @@ class Planner:
         self._fingerprint = (now, stamp)
         return stamp
 
+    def _lpips_key(self, cfg: dict[str, Any]) -> dict[str, Any]:
+        """``lpips_weights_fingerprint`` of the config's weights (the evaluate stages' keys), looked
+        up at most once a second like the conf/ folder (finding the files is ~20 stat calls):
+        weights installed while the API runs count from the next second on."""
+        from moenerf.metrics.lpips_weights import lpips_weights_fingerprint
+
+        weights = (cfg.get("eval") or {}).get("lpips_weights")
+        now = time.monotonic()
+        cached = self._lpips.get(weights)
+        if cached is None or now - cached[0] >= self.FINGERPRINT_SECONDS:
+            cached = self._lpips[weights] = (now, lpips_weights_fingerprint(weights))
+        return plain_copy(cached[1])
+
     def _compose(self, overrides: list[str]) -> dict[str, Any]:
         """``compose_config`` (pure, but ~1 s of Hydra work), memoised per override list and
         state of the conf/ folder: retries and sweeps over the same points compose once, and
@@ -82,7 +97,7 @@ class Planner:
             hit = self._cache.get(key)
             if hit is not None:
                 self._cache.move_to_end(key)
-                return copy.deepcopy(hit)
+                return json.loads(hit)
             pending = self._inflight.get(key)
             owner = pending is None
             if owner:  # the first request for this key composes; concurrent ones wait for it
@@ -91,7 +106,7 @@ class Planner:
             result = pending.result()
             if isinstance(result, RequestInvalid):
                 raise RequestInvalid(result.field, result.reason)
-            return copy.deepcopy(result)
+            return json.loads(result)
         try:
             cfg: dict[str, Any] | RequestInvalid = self.composer.compose(overrides, stamp)
         except ConfigValidationError as exc:
@@ -105,25 +120,36 @@ class Planner:
                 del self._inflight[key]
             pending.set_exception(exc)
             raise
+        # kept as the JSON the job store will hold: each hit decodes its own copy (json.loads is
+        # C, ~5x faster than copying the dict in Python); the caller keeps this one
+        frozen = cfg if isinstance(cfg, RequestInvalid) else json.dumps(cfg)
         with self._cache_lock:
             del self._inflight[key]
             if not isinstance(cfg, RequestInvalid):
-                self._cache[key] = copy.deepcopy(cfg)
+                self._cache[key] = frozen
                 while len(self._cache) > self.CACHE_SIZE:
                     self._cache.popitem(last=False)
-        pending.set_result(cfg)
+        pending.set_result(frozen)
         if isinstance(cfg, RequestInvalid):
             raise cfg
         return cfg
 
     def builtin_scenes(self) -> list[dict[str, Any]]:
+        return plain_copy(self._builtin_scenes())
+
+    def _builtin_scenes(self) -> list[dict[str, Any]]:
+        """The built-in scenes, shared (read only): per state of the conf/ folder."""
         from pipelines.config import list_builtin_scenes
 
         stamp = self._conf_fingerprint()
         cached = self._scenes
         if cached is None or cached[0] != stamp:
             cached = self._scenes = (stamp, list_builtin_scenes(self.settings.conf_dir))
-        return copy.deepcopy(cached[1])
+        return cached[1]
+
+    def _scene_options(self) -> set[str]:
+        """The built-in scenes' options and ``folder`` (what ``scene=`` may name besides a dataset)."""
+        return {s["option"] for s in self._builtin_scenes()} | {"folder"}
 
     def datasets(self) -> list[dict[str, Any]]:
         root = self.settings.datasets_root.resolve()
@@ -157,7 +183,7 @@ class Planner:
             raw += config_to_overrides(config)
         out: list[str] = []
         shown: list[str] = []
-        scene_names = {s["option"] for s in self.builtin_scenes()} | {"folder"}
+        scene_names = self._scene_options()
         for text in raw:
             key, value = check_override(text)
             bare = unquote(value)
@@ -208,15 +234,20 @@ class Planner:
         with self._cache_lock:
             hit = self._plans.get(key)
         if hit is not None:
-            return copy.deepcopy(hit)
+            cfg, specs, meta = json.loads(hit)
+            return cfg, specs, meta
         cfg = self._compose(overrides)
         check_config(cfg, overrides)
         # _compose returns validate()'s result: no second pass. Stage keys and meta never depend on the job's name
-        plan = build_plan(cfg, validated=True)
-        result = (cfg, [s.to_dict() for s in plan.stages], dict(plan.meta))
+        plan = build_plan(cfg, validated=True, lpips_key=self._lpips_key(cfg))
+        # the specs as StageSpec.to_dict gives them, uncopied: this result is copied once, below
+        specs = [{"name": s.name, "kind": s.kind, "config": s.config, "deps": s.deps, "key": s.key, "runtime": s.runtime}
+                 for s in plan.stages]
+        result = (cfg, specs, dict(plan.meta))
         if (cfg.get("scene") or {}).get("kind") != "dataset":
+            frozen = json.dumps(result)  # as in _compose: hits decode their own copy, the caller keeps this one
             with self._cache_lock:
-                self._plans[key] = copy.deepcopy(result)
+                self._plans[key] = frozen
                 while len(self._plans) > self.CACHE_SIZE:
                     self._plans.popitem(last=False)
         return result

@@ -67,7 +67,7 @@ def fake_plan(options: dict[str, Any]) -> list[NewStage]:
 class FakePlanner(Planner):
     """The real request checks, a fake plan (``fake.*`` overrides pick its shape)."""
 
-    def builtin_scenes(self) -> list[dict[str, Any]]:
+    def _builtin_scenes(self) -> list[dict[str, Any]]:
         return [{"option": "diffuse", "name": "diffuse", "description": "fake"}]
 
     def prewarm(self) -> None:

@@ -20,11 +20,29 @@ from pipelines.config.schema import CONTROLS, PipelineConf
 SCENE_KINDS = ("simulated", "dataset")
 
 
+_SCALARS = (str, int, float, bool, type(None))
+
+
+def plain_copy(value: Any) -> Any:
+    """A deep copy of JSON-like data (dicts, lists, tuples, scalars) without ``copy.deepcopy``'s
+    memo and dispatch (several times faster); any other object is deep-copied."""
+    kind = type(value)
+    if kind is dict:
+        return {k: plain_copy(v) for k, v in value.items()}
+    if kind is list:
+        return [plain_copy(v) for v in value]
+    if kind in _SCALARS:
+        return value
+    if kind is tuple:
+        return tuple(plain_copy(v) for v in value)
+    return copy.deepcopy(value)
+
+
 def validate(cfg: dict, *, schema_checked: bool = False) -> dict:
     """Check a composed config and return a normalised copy: ``moe.top_k`` as a sorted list of
     ints, ``expert.capacity_factors`` as the M factors in use, the dataset path absolute,
     ``workdir`` absolute.  Raises :class:`ConfigValidationError`."""
-    cfg = copy.deepcopy(cfg)
+    cfg = plain_copy(cfg)
     if not schema_checked:  # True: ``cfg`` comes from a config typed by the schema (OmegaConf checked it)
         _check_schema(cfg)
     _validate_scene(cfg)

@@ -1,14 +1,21 @@
 """Routes: jobs, sweeps, scenes.  Every route here needs a bearer token (see service.auth).
 
-Routes are plain ``def``: FastAPI runs them in its thread pool, so composing a config
-(Hydra, CPU-bound) never blocks the event loop.
+Reads are plain ``def`` (FastAPI's thread pool).  Submissions are planned and stored off
+the event loop too, but in a queue of their own (:func:`_in_submit_queue`): first come,
+first served, one at a time on SQLite.  Planning is CPU-bound Python under one GIL, so
+forty pool threads planning at once only take turns (each answer waits for all of them,
+and the GIL favours no one: the slowest waited several times the mean) while their SQLite
+writes contend for the one write lock; in a queue each answer waits for the submissions
+ahead of it only.
 """
 
 from __future__ import annotations
 
+import functools
 import re
 from typing import Annotated, Any
 
+import anyio
 from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
 
 from service.api.schemas import (
@@ -77,6 +84,17 @@ def _idempotency_key(value: str | None) -> str | None:
     return value
 
 
+def submit_limiter(db_url: str) -> anyio.CapacityLimiter:
+    """The submission queue's width: 1 on SQLite (one writer at a time anyway), a few on a
+    server database whose round trips a second submission can overlap."""
+    return anyio.CapacityLimiter(1 if db_url.startswith("sqlite") else 4)
+
+
+async def _in_submit_queue(request: Request, fn, *args: Any) -> Any:
+    """Run ``fn(*args)`` in a worker thread behind the app's submission limiter (FIFO)."""
+    return await anyio.to_thread.run_sync(functools.partial(fn, *args), limiter=request.app.state.submit_limiter)
+
+
 def _submit(request: Request, response: Response, caller: Principal, kind: str, data: dict[str, Any],
             key: str | None, plan) -> Any:
     """Shared by jobs and sweeps: replay an idempotent retry, else plan (422 on a bad
@@ -111,7 +129,7 @@ def _submit(request: Request, response: Response, caller: Principal, kind: str, 
 
 @router.post("/jobs", status_code=status.HTTP_202_ACCEPTED, response_model=JobOut, responses={**E401, **E413, **E422},
              summary="Submit a pipeline job")
-def submit_job(
+async def submit_job(
     body: JobRequest,
     request: Request,
     response: Response,
@@ -124,10 +142,14 @@ def submit_job(
     header, a retry returns the job the first request created (same key, same body), and a
     different body under a used key is a 422."""
     key = _idempotency_key(idempotency_key)
+    return await _in_submit_queue(request, _submit_job, request, response, caller, body.model_dump(exclude_none=True), key)
+
+
+def _submit_job(request: Request, response: Response, caller: Principal, data: dict[str, Any], key: str | None) -> JobOut:
     planner = request.app.state.planner
-    replay = _submit(request, response, caller, "job", body.model_dump(exclude_none=True), key,
-                     lambda data: [planner.plan_job(data)])
-    job = request.app.state.store.get_job(replay.job_ids[0], caller.owner_hash)
+    replay = _submit(request, response, caller, "job", data, key, lambda data: [planner.plan_job(data)])
+    # a new job's records came back from the insert; a replayed one is read
+    job = replay.jobs[0] if replay.jobs else request.app.state.store.get_job(replay.job_ids[0], caller.owner_hash)
     response.headers["Location"] = f"/jobs/{job.id}"
     return job_out(request, job)
 
@@ -188,7 +210,7 @@ def job_log(job_id: str, request: Request, caller: Caller,
 
 @router.post("/sweeps", status_code=status.HTTP_202_ACCEPTED, response_model=SweepOut,
              responses={**E401, **E413, **E422}, summary="Submit a sweep (a grid of jobs)")
-def submit_sweep(
+async def submit_sweep(
     body: SweepRequest,
     request: Request,
     response: Response,
@@ -198,8 +220,12 @@ def submit_sweep(
     """Its size is checked first (at most ``MOENERF_MAX_SWEEP_JOBS`` points), then every point
     is validated before anything is stored: one bad point rejects the sweep."""
     key = _idempotency_key(idempotency_key)
-    replay = _submit(request, response, caller, "sweep", body.model_dump(exclude_none=True), key,
-                     request.app.state.planner.plan_sweep)
+    return await _in_submit_queue(request, _submit_sweep, request, response, caller, body.model_dump(exclude_none=True), key)
+
+
+def _submit_sweep(request: Request, response: Response, caller: Principal, data: dict[str, Any],
+                  key: str | None) -> SweepOut:
+    replay = _submit(request, response, caller, "sweep", data, key, request.app.state.planner.plan_sweep)
     response.headers["Location"] = f"/sweeps/{replay.sweep_id}"
     return sweep_out(request.app.state.store.get_sweep(replay.sweep_id, caller.owner_hash))
 

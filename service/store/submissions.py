@@ -4,15 +4,29 @@ from __future__ import annotations
 
 import uuid
 from collections.abc import Sequence
+from types import SimpleNamespace
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import func, insert, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import selectinload
 
 from service.store.base import StoreBase
 from service.store.models import TERMINAL, IdempotencyKey, Job, JobState, Stage, StageState, Sweep, utcnow
 from service.store.values import Conflict, IdempotencyConflict, NewJob, NotFound, Submission
+
+
+def _record(model: type, row: dict[str, Any], **extra: Any) -> SimpleNamespace:
+    """A just-inserted row as a plain object with every column attribute of ``model`` (None
+    where the row sets none, as the database stores it): what the views read, without the
+    ORM's per-attribute instrumentation (an ORM instance per stage cost more than the insert)."""
+    names = _COLUMNS.get(model)
+    if names is None:
+        names = _COLUMNS[model] = tuple(attr.key for attr in model.__mapper__.column_attrs)
+    return SimpleNamespace(**{name: row.get(name) for name in names}, **extra)
+
+
+_COLUMNS: dict[type, tuple[str, ...]] = {}
 
 
 class SubmissionsMixin(StoreBase):
@@ -27,63 +41,59 @@ class SubmissionsMixin(StoreBase):
         fingerprint: str = "",
         sweep_request: dict[str, Any] | None = None,
     ) -> Submission:
-        """Persist one job (or a sweep of jobs) atomically; a known Idempotency-Key replays."""
-        if idempotency_key:
-            existing = self.replay(owner_hash, idempotency_key, fingerprint)
-            if existing is not None:
-                return existing
+        """Persist one job (or a sweep of jobs) atomically; a known Idempotency-Key replays.
+
+        The rows go in as a few multi-row INSERTs (the ORM's unit of work spent ~10 ms on a
+        job's 17 stages), the idempotency key in the same transaction: a second submission
+        under a used key fails on its primary key and replays the first.  A created
+        submission carries its job records (``Submission.jobs``: plain objects with the
+        attributes ``get_job`` would read back), so the API answers without reading them."""
         sweep_id = str(uuid.uuid4()) if sweep_request is not None else None
         job_ids = [str(uuid.uuid4()) for _ in jobs]
+        now = utcnow()
+        job_rows: list[dict[str, Any]] = []
+        stage_rows: list[dict[str, Any]] = []
+        per_job: list[list[dict[str, Any]]] = []
+        for index, (job_id, new) in enumerate(zip(job_ids, jobs)):
+            job_rows.append({
+                "id": job_id, "owner_hash": owner_hash, "owner_name": owner_name, "name": new.name,
+                "sweep_id": sweep_id, "sweep_index": index if sweep_id else None, "state": JobState.queued.value,
+                "request": new.request, "overrides": list(new.overrides), "config": new.config,
+                "plan_meta": new.plan_meta, "round": 0, "created_at": now,
+            })
+            per_job.append([{"job_id": job_id, "position": i, "name": st.name, "kind": st.kind, "key": st.key,
+                             "deps": list(st.deps), "spec": st.spec, "state": StageState.pending.value, "attempts": 0}
+                            for i, st in enumerate(new.stages)])
+            stage_rows += per_job[-1]
         try:
             with self.session() as s:
+                if idempotency_key:  # first: a used key fails before the big rows are written
+                    s.execute(insert(IdempotencyKey.__table__).values(
+                        owner_hash=owner_hash, key=idempotency_key, fingerprint=fingerprint,
+                        job_id=None if sweep_id else job_ids[0], sweep_id=sweep_id, created_at=now))
                 if sweep_id:
-                    s.add(Sweep(id=sweep_id, owner_hash=owner_hash, owner_name=owner_name, request=sweep_request))
-                    s.flush()
-                for index, (job_id, new) in enumerate(zip(job_ids, jobs)):
-                    job = Job(
-                        id=job_id,
-                        owner_hash=owner_hash,
-                        owner_name=owner_name,
-                        name=new.name,
-                        sweep_id=sweep_id,
-                        sweep_index=index if sweep_id else None,
-                        state=JobState.queued.value,
-                        request=new.request,
-                        overrides=list(new.overrides),
-                        config=new.config,
-                        plan_meta=new.plan_meta,
-                        round=0,
-                        created_at=utcnow(),
-                    )
-                    job.stages = [
-                        Stage(position=i, name=st.name, kind=st.kind, key=st.key, deps=list(st.deps), spec=st.spec)
-                        for i, st in enumerate(new.stages)
-                    ]
-                    s.add(job)
-                if idempotency_key:
-                    s.add(
-                        IdempotencyKey(
-                            owner_hash=owner_hash,
-                            key=idempotency_key,
-                            fingerprint=fingerprint,
-                            job_id=None if sweep_id else job_ids[0],
-                            sweep_id=sweep_id,
-                        )
-                    )
+                    s.execute(insert(Sweep.__table__).values(id=sweep_id, owner_hash=owner_hash, owner_name=owner_name,
+                                                             request=sweep_request, created_at=now))
+                s.execute(insert(Job.__table__), job_rows)
+                if stage_rows:
+                    s.execute(insert(Stage.__table__), stage_rows)
         except IntegrityError:
-            # A concurrent retry with the same key committed first: return its job.
+            # the key was used before (or a concurrent retry with it committed first): its submission
             if idempotency_key:
                 existing = self.replay(owner_hash, idempotency_key, fingerprint)
                 if existing is not None:
                     return existing
             raise
-        return Submission(created=True, job_ids=job_ids, sweep_id=sweep_id)
+        records = [_record(Job, row, stages=[_record(Stage, st) for st in stages]) for row, stages in zip(job_rows, per_job)]
+        return Submission(created=True, job_ids=job_ids, sweep_id=sweep_id, jobs=records)
 
     def replay(self, owner_hash: str, key: str, fingerprint: str) -> Submission | None:
         """The earlier submission under this Idempotency-Key, if any (IdempotencyConflict when
         the key came with another request)."""
-        with self.reading() as s:
-            row = s.get(IdempotencyKey, (owner_hash, key))
+        keys = IdempotencyKey.__table__.c
+        with self.reading() as s:  # a Core select: the ORM's identity map and loading cost more than the query
+            row = s.execute(select(keys.fingerprint, keys.job_id, keys.sweep_id)
+                            .where(keys.owner_hash == owner_hash, keys.key == key)).first()
             if row is None:
                 return None
             if row.fingerprint != fingerprint:

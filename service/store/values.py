@@ -27,6 +27,7 @@ class Submission:
     created: bool
     job_ids: list[str]
     sweep_id: str | None = None
+    jobs: list[Any] | None = None  # a created submission's job records (plain objects); None on a replay
 
 @dataclass
 class StartDecision:

@@ -1,0 +1,208 @@
+"""The submit path's shortcuts give what the long way gives (issue 18: a submission costs a few
+ms of CPU, every validation as strict as before).
+
+- the override parse cache's direct construction of simple overrides = Hydra's parser;
+- ``check_config``'s inlined walk = the generator walk it replaced (same refusals, same field);
+- a job's answer built from the inserted rows = the job read back (``GET /jobs/{id}``);
+- a planned job from the planner's cache (a JSON snapshot) = the one planned first, and both =
+  ``build_plan`` of the full composition;
+- a base composed once however many requests ask for it at once.
+
+The plain composition path against Hydra's full composition is in test_service_composition.py
+(slow: a Hydra composition per case).
+"""
+
+from __future__ import annotations
+
+import copy
+import threading
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.errors import RequestInvalid
+from service.limits import MAX_DEPTH, _walk, check_config, check_number, check_string
+from service.overrides import _simple_override, parse_overrides
+from service.settings import Settings
+
+TOKEN = "alice-token-0123456789"
+
+OVERRIDES = [
+    "seed=3", "seed=-3", "seed=+3", "seed=0", "seed=007", "a.b=1.5", "a=1.", "a=.5", "a=1e-3", "a=1E5", "a=-2.5e+3",
+    "a=0.0", "a=1_000", "a=0e0", "a=-0", "a=+.5", "a=1.e5", "a=inf", "a=-inf", "a=nan", "a=NaN", "a=infinity", "a=nan1",
+    "a=true", "a=True", "a=FALSE", "a=null", "a=NULL", "a=None", "a=tiny", "a=tiny-hash", "a=_x", "a=x1", "a=e5",
+    "+a.b=1", "++a.b=x", "+a=true", "a=abc def", "a= 3", "a=3 ", "a.0=1", "a=[1,2]", "a=1,2", "~a", "~a=1", "a=",
+    "x.y_z.w9=2.0", "a='q'", 'a="q"', "a=range(0,3)", "experiment=tiny", "moe.lambda_aux=1e-4", "a.b-c=1", "a@p=1",
+]
+
+
+@pytest.mark.parametrize("text", OVERRIDES)
+def test_simple_overrides_are_what_hydras_parser_makes(text):
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    direct = _simple_override(text)
+    try:
+        hydra = OverridesParser.create().parse_overrides([text])[0]
+    except Exception:  # noqa: BLE001 - a string Hydra refuses must not be built directly either
+        assert direct is None
+        with pytest.raises(Exception):
+            parse_overrides([text])
+        return
+    if direct is not None:  # every field: type, key, value type, value, package, input line (repr: nan != nan)
+        assert repr(direct) == repr(hydra)
+        assert type(direct.value()) is type(hydra.value())
+    assert repr(parse_overrides([text])) == repr([hydra])  # through the cache, either way
+    assert repr(parse_overrides([text])) == repr([hydra])
+
+
+def test_the_simple_parser_takes_the_common_forms():
+    for text in ("seed=3", "moe.lambda_aux=1e-4", "moe.ensemble=false", "name=lab_run", "+a.b=2", "++a.b=null"):
+        assert _simple_override(text) is not None, text
+
+
+# ---- check_config --------------------------------------------------------------------------------
+
+
+def reference_check_config(cfg):
+    """check_config's leaf checks as written before the inlined walk (the generator walk)."""
+    for where, leaf in _walk(cfg, ""):
+        if where.startswith(("hydra", "workdir", "scene.")):
+            continue
+        check_number(where, leaf)
+        if isinstance(leaf, str):
+            check_string(leaf, where)
+
+
+@pytest.fixture(scope="module")
+def composed():
+    from pipelines.config import compose_config
+
+    return compose_config(["experiment=tiny"])
+
+
+def _nest(depth):
+    value = 1
+    for _ in range(depth):
+        value = [value]
+    return value
+
+
+MUTATIONS = [
+    ("moe.num_experts", 1000), ("moe.lambda_aux", float("nan")), ("train.pretrain.steps", 10**9),
+    ("train.finetune.lr", float("inf")), ("name", "a\x00b"), ("name", "\ud800"), ("data.resolution", 5000),
+    ("scene.simulator.extra", 10**9), ("scene.name", "x\x00"), ("workdir", "\x01"), ("expert.kwargs.x", _nest(MAX_DEPTH)),
+    ("scene.simulator.deep", _nest(MAX_DEPTH)), ("seed", 2**60), ("eval.max_images", -1), ("tracking.experiment", "\x07"),
+]
+
+
+def _set(cfg, dotted, value):
+    *parents, last = dotted.split(".")
+    node = cfg
+    for part in parents:
+        node = node[part]
+    node[last] = value
+
+
+def _outcome(fn, cfg):
+    try:
+        fn(cfg)
+    except RequestInvalid as exc:
+        return exc.field, exc.reason
+    return None
+
+
+@pytest.mark.parametrize("mutations", [[m] for m in MUTATIONS] + [MUTATIONS[:3], MUTATIONS[3:8], MUTATIONS[::-1]])
+def test_check_config_refuses_what_the_generator_walk_refused(composed, mutations):
+    cfg = copy.deepcopy(composed)
+    for dotted, value in mutations:
+        _set(cfg, dotted, value)
+    expected = _outcome(reference_check_config, cfg)
+    got = _outcome(check_config, cfg)
+    if expected is not None:  # the same field first, for the same reason
+        assert got == expected
+    else:  # the new walk's only other checks: the expert options and the experiment name
+        assert got is None or got[0] in ("tracking.experiment",) or got[0].startswith("expert.kwargs.")
+
+
+def test_check_config_passes_the_composed_presets(composed):
+    reference_check_config(composed)
+    check_config(composed)
+
+
+# ---- the answer to a submission, from the inserted rows ------------------------------------------
+
+
+def _settings(tmp_path):
+    return Settings(state_dir=tmp_path / "state", data_root=tmp_path / "data", api_tokens=f"alice:{TOKEN}")
+
+
+@pytest.fixture
+def app(tmp_path):
+    return create_app(_settings(tmp_path), embedded_worker=False)
+
+
+def test_a_new_jobs_answer_is_the_job_as_read_back(tmp_path):
+    from service.testing import FakePlanner
+
+    settings = _settings(tmp_path)
+    app = create_app(settings, planner=FakePlanner(settings), embedded_worker=False)
+    with TestClient(app) as client:
+        headers = {"Authorization": f"Bearer {TOKEN}"}
+        for body in ({"overrides": ["fake.experts=3", "seed=11"], "name": "first"}, {"overrides": ["fake.experts=1"]}):
+            created = client.post("/jobs", json=body, headers={**headers, "Idempotency-Key": f"k-{body.get('name')}"})
+            assert created.status_code == 202, created.text
+            read = client.get(f"/jobs/{created.json()['id']}", headers=headers)
+            assert read.status_code == 200
+            assert created.json() == read.json()
+            replayed = client.post("/jobs", json=body, headers={**headers, "Idempotency-Key": f"k-{body.get('name')}"})
+            assert replayed.headers.get("Idempotent-Replayed") == "true"
+            assert replayed.json() == read.json()
+
+
+# ---- the planner's caches ------------------------------------------------------------------------
+
+
+@pytest.mark.slow  # Hydra compositions
+def test_a_cached_plan_is_the_plan_first_made_and_both_are_the_full_compositions(app, tmp_path):
+    from pipelines.config import compose_config
+    from pipelines.graph import build_plan
+
+    with TestClient(app):
+        planner = app.state.planner
+        body = {"overrides": ["experiment=tiny", "seed=5", "moe.lambda_aux=0.01"], "name": "n"}
+        first = planner.plan_job(body)
+        again = planner.plan_job(body)  # from the cache's JSON snapshot
+        for job in (first, again):
+            job.config.pop("name")
+        assert again.config == first.config
+        assert [s.spec for s in again.stages] == [s.spec for s in first.stages]
+        assert again.plan_meta == first.plan_meta
+        full = compose_config(body["overrides"] + planner.server_overrides())
+        assert first.config == {k: v for k, v in full.items() if k != "name"}
+        assert [s.spec for s in first.stages] == [s.to_dict() for s in build_plan(full).stages]
+        assert planner.composer.plain >= 1  # it took the plain path
+
+
+def test_a_base_is_composed_once_for_concurrent_requests(tmp_path):
+    from pipelines.config import CONF_DIR
+    from service.composition import Composer
+
+    composer = Composer(CONF_DIR)
+    calls = []
+
+    def slow_compose(choice):
+        calls.append(choice)
+        time.sleep(0.3)
+        return object()
+
+    composer._compose_choices = slow_compose
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(composer._base(("experiment=tiny",), ("sig",))))
+               for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(5)
+    assert len(calls) == 1 and len(got) == 8 and len({id(g) for g in got}) == 1
