@@ -135,7 +135,7 @@ async def submit_job(
     response: Response,
     caller: Caller,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=255)] = None,
-) -> JobOut:
+) -> Response:
     """Validates the request by composing its Hydra config, stores the job and queues it.
 
     Answers ``202 Accepted`` with ``Location: /jobs/{id}``.  With an ``Idempotency-Key``
@@ -145,13 +145,21 @@ async def submit_job(
     return await _in_submit_queue(request, _submit_job, request, response, caller, body.model_dump(exclude_none=True), key)
 
 
-def _submit_job(request: Request, response: Response, caller: Principal, data: dict[str, Any], key: str | None) -> JobOut:
+def _submit_job(request: Request, response: Response, caller: Principal, data: dict[str, Any], key: str | None) -> Response:
     planner = request.app.state.planner
     replay = _submit(request, response, caller, "job", data, key, lambda data: [planner.plan_job(data)])
     # a new job's records came back from the insert; a replayed one is read
     job = replay.jobs[0] if replay.jobs else request.app.state.store.get_job(replay.job_ids[0], caller.owner_hash)
     response.headers["Location"] = f"/jobs/{job.id}"
-    return job_out(request, job)
+    return _answer(job_out(request, job), response, status.HTTP_202_ACCEPTED)
+
+
+def _answer(model: Any, response: Response, status_code: int) -> Response:
+    """``model`` as the JSON response, serialised once by pydantic (in this thread, not on the
+    event loop) with the headers set on ``response``: returned as a model, FastAPI would dump
+    it, validate the dump against the response model and serialise it again (~1 ms a job)."""
+    headers = {k: v for k, v in response.headers.items() if k.lower() != "content-length"}
+    return Response(model.model_dump_json(), status_code=status_code, media_type="application/json", headers=headers)
 
 
 @router.get("/jobs", response_model=JobList, responses={**E401, **E422_QUERY}, summary="List your jobs")
@@ -216,7 +224,7 @@ async def submit_sweep(
     response: Response,
     caller: Caller,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=255)] = None,
-) -> SweepOut:
+) -> Response:
     """Its size is checked first (at most ``MOENERF_MAX_SWEEP_JOBS`` points), then every point
     is validated before anything is stored: one bad point rejects the sweep."""
     key = _idempotency_key(idempotency_key)
@@ -224,10 +232,11 @@ async def submit_sweep(
 
 
 def _submit_sweep(request: Request, response: Response, caller: Principal, data: dict[str, Any],
-                  key: str | None) -> SweepOut:
+                  key: str | None) -> Response:
     replay = _submit(request, response, caller, "sweep", data, key, request.app.state.planner.plan_sweep)
     response.headers["Location"] = f"/sweeps/{replay.sweep_id}"
-    return sweep_out(request.app.state.store.get_sweep(replay.sweep_id, caller.owner_hash))
+    return _answer(sweep_out(request.app.state.store.get_sweep(replay.sweep_id, caller.owner_hash)), response,
+                   status.HTTP_202_ACCEPTED)
 
 
 @router.get("/sweeps/{sweep_id}", response_model=SweepOut, responses={**E401, **E404_SWEEP},

@@ -66,7 +66,7 @@ class SubmissionsMixin(StoreBase):
                             for i, st in enumerate(new.stages)])
             stage_rows += per_job[-1]
         try:
-            with self.session() as s:
+            with self.writing() as s:
                 if idempotency_key:  # first: a used key fails before the big rows are written
                     s.execute(insert(IdempotencyKey.__table__).values(
                         owner_hash=owner_hash, key=idempotency_key, fingerprint=fingerprint,
@@ -91,7 +91,7 @@ class SubmissionsMixin(StoreBase):
         """The earlier submission under this Idempotency-Key, if any (IdempotencyConflict when
         the key came with another request)."""
         keys = IdempotencyKey.__table__.c
-        with self.reading() as s:  # a Core select: the ORM's identity map and loading cost more than the query
+        with self.reading_rows() as s:  # Core: the ORM session and loading cost more than the query
             row = s.execute(select(keys.fingerprint, keys.job_id, keys.sweep_id)
                             .where(keys.owner_hash == owner_hash, keys.key == key)).first()
             if row is None:
