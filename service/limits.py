@@ -170,6 +170,18 @@ def _set_by_request(key: str, overrides: list[str]) -> bool:
 _SERVER_OWNED = ("hydra", "workdir", "scene.")
 
 
+def _too_deep(item: Any, level: int) -> bool:
+    """Whether something in ``item`` (at nesting ``level``) lies deeper than MAX_DEPTH (the
+    recursion stops there, so it is bounded whatever the input)."""
+    if level > MAX_DEPTH:
+        return True
+    if isinstance(item, dict):
+        return any(_too_deep(sub, level + 1) for sub in item.values())
+    if isinstance(item, (list, tuple)):
+        return any(_too_deep(sub, level + 1) for sub in item)
+    return False
+
+
 def _check_leaf(where: str, leaf: Any) -> None:
     """check_config's check of one leaf (or key) of the composed config, not under one of the
     server's own keys (a scene spec's numbers are the scene's)."""
@@ -185,12 +197,15 @@ def check_config(cfg: dict[str, Any], overrides: list[str] = ()) -> None:
     # _walk's traversal (the same order, so the same field is named first), inlined: the
     # generator cost more than the checks on a composed config's ~430 nodes, half of them the
     # scene spec's, which only the depth bound applies to (``quiet``: a path under one of the
-    # server's own keys, as every path below it is)
+    # server's own keys, as every path below it is).  A quiet subtree within the bound holds
+    # no refusal, so it is measured, not walked; one beyond it is walked to name the path.
     stack: list[tuple[Any, str, int, bool]] = [(cfg, "", 0, False)]
     while stack:
         item, where, level, quiet = stack.pop()
         if level > MAX_DEPTH:
             raise RequestInvalid(where or "body", f"nested more than {MAX_DEPTH} levels deep")
+        if quiet and not _too_deep(item, level):
+            continue
         if isinstance(item, dict):
             for key, sub in item.items():
                 path = f"{where}.{key}" if where else str(key)
