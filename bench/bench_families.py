@@ -168,6 +168,11 @@ def _child(queue, code_root, *args) -> None:
     if code_root:  # another revision's moenerf, ahead of the working tree's
         sys.path.insert(0, code_root)
     try:
+        import moenerf
+
+        expected = Path(code_root or Path(__file__).resolve().parents[1]).resolve()
+        if expected not in Path(moenerf.__file__).resolve().parents:
+            raise RuntimeError(f"imported moenerf from {moenerf.__file__}, not from {expected}")
         queue.put(measure_family(*args))
     except Exception as e:  # report, do not hang the parent
         queue.put({"family": args[0], "error": f"{type(e).__name__}: {e}"})

@@ -1,4 +1,4 @@
-"""bench/bench_families.py runs, and measures a git revision beside the working tree."""
+"""The speed benches run, and measure a git revision beside the working tree."""
 
 import subprocess
 import sys
@@ -37,3 +37,20 @@ def test_an_unknown_revision_is_one_clear_line():
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )
     assert out.returncode != 0 and "--baseline no-such-rev: git archive failed" in out.stderr
+
+
+@pytest.mark.slow  # a scene simulated, then three trainings of a few steps in subprocesses: ~40 s
+def test_the_training_step_bench_prints_both_codes_and_their_ratio():
+    out = subprocess.run(
+        [sys.executable, "bench/bench_train_step.py", "--resolution", "16", "--factor", "0.05", "--steps", "3",
+         "--rays", "64", "--baseline", "HEAD", "--rounds", "1"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = [line.split() for line in out.stdout.splitlines() if line.startswith(("working tree", "HEAD "))]
+    assert len(rows) == 2
+    for row in rows:
+        cpu_ms, psnr = float(row[-5]), float(row[-3])
+        assert cpu_ms > 0 and 0 < psnr < 100
+    ratio = float(out.stdout.split("ms: ")[-1].split("x less")[0])
+    assert 0.05 < ratio < 20
