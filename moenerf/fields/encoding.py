@@ -118,13 +118,8 @@ class DenseGrid(nn.Module):
         """The grid as rows [nx*ny*nz, C] (vertex (i, j, k) is row (i * ny + j) * nz + k): a view."""
         return self.grid.view(-1, self.channels)
 
-    def corners(self, xn: Tensor) -> tuple[Tensor, Tensor]:
-        """:func:`trilinear_corners` of ``xn`` in this grid (share them with a grid of the same shape)."""
-        return trilinear_corners(xn.to(self.grid.dtype), self.shape)
-
-    def forward(self, xn: Tensor, corners: tuple[Tensor, Tensor] | None = None) -> Tensor:
-        """xn: [P, 3] in [-1, 1] (x, y, z) -> [P, C].  ``corners``: ``self.corners(xn)`` when the
-        caller has them already (a grid of the same shape read at the same points)."""
+    def forward(self, xn: Tensor) -> Tensor:
+        """xn: [P, 3] in [-1, 1] (x, y, z) -> [P, C]."""
         if xn.shape[0] == 0:
             return xn.new_zeros(0, self.channels)
         if self.channels == 1:
@@ -134,7 +129,7 @@ class DenseGrid(nn.Module):
             g = xn.flip(-1).reshape(1, 1, 1, -1, 3).to(self.grid.dtype)
             out = F.grid_sample(self.channels_first(), g, mode="bilinear", padding_mode="zeros", align_corners=True)
             return out.reshape(-1, 1)
-        idx, w = self.corners(xn) if corners is None else corners
+        idx, w = trilinear_corners(xn.to(self.grid.dtype), self.shape)
         return weighted_row_gather(idx, w, self.table())[0]
 
     @torch.no_grad()
