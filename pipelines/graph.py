@@ -5,7 +5,8 @@ Pure (no torch, no mlflow): the API process builds plans to show and dispatch th
 Stages of one pipeline (M experts, k values K)::
 
     scene                          simulate the scene (or point at the dataset folder)
-    pretrain/expert{i}, i < M      expert i alone, capacity factor f_i
+    pretrain/expert{i}, i < M      expert i alone, capacity factor f_i (scratch=true: init/expert{i},
+                                   the untrained expert, and the finetune takes every step)
     finetune/top{k}, k in K        gate + experts jointly, top-k routing
     finetune/ensemble              all experts jointly, G_i = 1/M
     baseline/extended              expert M-1 keeps training for finetune.steps more steps
@@ -187,11 +188,15 @@ def build_plan(cfg: dict[str, Any], *, validated: bool = False, lpips_key: dict[
     M = int(moe["num_experts"])
     pre_train = _no_none(cfg["train"]["pretrain"])
     ft_train = _no_none(cfg["train"]["finetune"])
+    scratch = bool(cfg.get("scratch"))
     experts = []
     for i, factor in enumerate(expert["capacity_factors"][:M]):
-        spec = add(f"pretrain/expert{i}", "pretrain",
-                   {"family": expert["family"], "kwargs": expert["kwargs"], "capacity_factor": float(factor),
-                    "train": pre_train, "load": load}, [SCENE])
+        ecfg = {"family": expert["family"], "kwargs": expert["kwargs"], "capacity_factor": float(factor),
+                "train": pre_train, "load": load}
+        if scratch:  # the expert as initialised (the box still from train.pretrain's settings), never trained
+            spec = add(f"init/expert{i}", "pretrain", {**ecfg, "scratch": True}, [SCENE])
+        else:
+            spec = add(f"pretrain/expert{i}", "pretrain", ecfg, [SCENE])
         experts.append(spec.name)
 
     # every other MoEConfig option that is set (None: the core's default, out of the key)
@@ -202,6 +207,19 @@ def build_plan(cfg: dict[str, Any], *, validated: bool = False, lpips_key: dict[
     moe_budget = {"pretrain_steps_per_expert": pre_steps, "num_experts": M, "finetune_steps": ft_steps,
                   "total_steps": M * pre_steps + ft_steps,
                   "statement": f"{M} experts pretrained {pre_steps} steps each, then {ft_steps} joint finetune steps"}
+    if scratch:
+        # the same total steps, all of them joint: the finetune's schedule over M x pretrain + finetune steps,
+        # its occupancy refreshes starting when the pretraining's would (an untrained density marks all space empty)
+        ft_train = {**ft_train, "steps": M * pre_steps + ft_steps,
+                    "occupancy_start": int(pre_train.get("occupancy_start", ft_train.get("occupancy_start", 0)) or 0)}
+        moe_budget = {"pretrain_steps_per_expert": 0, "num_experts": M, "finetune_steps": M * pre_steps + ft_steps,
+                      "total_steps": M * pre_steps + ft_steps,
+                      "statement": f"{M} experts trained from their initialisation inside the mixture for "
+                                   f"{M * pre_steps + ft_steps} joint steps (= {M} x {pre_steps} + {ft_steps}), no pretraining"}
+    if scratch and "init" not in (moe.get("filter") or {}):
+        # V_D is baked from a trained expert's density; an untrained one has none to give (it would keep
+        # every point or none), so a mixture trained from scratch filters nothing unless told otherwise
+        moe = {**moe, "filter": {**(moe.get("filter") or {}), "init": "none"}}
     for k in moe["top_k"]:
         mcfg = {"top_k": int(k), "ensemble": False, "lambda_aux": float(moe["lambda_aux"]), **moe_common,
                 "gate": moe.get("gate") or {}, "filter": moe.get("filter") or {}}
@@ -279,7 +297,7 @@ def build_plan(cfg: dict[str, Any], *, validated: bool = False, lpips_key: dict[
 
     meta = {"scene": scene["name"], "family": expert["family"], "num_experts": M, "lambda_aux": float(moe["lambda_aux"]),
             "top_k": list(moe["top_k"]), "code_version": version,
-            "seed": int(cfg.get("seed", 0)), "controls": controls, "name": cfg.get("name") or f"{scene['name']}-{expert['family']}-M{M}"}
+            "seed": int(cfg.get("seed", 0)), "controls": controls, "scratch": scratch, "name": cfg.get("name") or f"{scene['name']}-{expert['family']}-M{M}"}
     deps = [m["evaluate"] for m in models] + sorted({t for m in models for t in m["train"]})
     add(REPORT, "report", {"models": models, "meta": {k: v for k, v in meta.items() if k != "code_version"},
                            "report_code": report_code_version()}, deps)

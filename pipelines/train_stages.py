@@ -68,7 +68,12 @@ def pretrain_stage(ctx: StageContext) -> dict[str, Any]:
     # the box goes in before scaling: a family may size itself from it (TensoRF's parameter count)
     kwargs = known[cfg["family"]].scale_capacity({**cfg["kwargs"], "aabb": box.tolist()}, float(cfg["capacity_factor"]))
     field = build_field(cfg["family"], **kwargs)
-    out = _train_and_save(ctx, field, scene, train_cfg)
+    if cfg.get("scratch"):  # scratch=true: the expert as initialised, trained only inside the mixture
+        out = _save_field(ctx, field, 0, None)
+        out["training"] = {"start_step": 0, "steps_run": 0, "final_step": 0, "train_seconds": 0.0, "seconds_this_run": 0.0,
+                           "final": {}}
+    else:
+        out = _train_and_save(ctx, field, scene, train_cfg)
     out["kwargs"] = {k: v for k, v in kwargs.items() if k != "aabb"}
     out["box"] = box_record
     return out

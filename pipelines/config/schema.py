@@ -20,7 +20,7 @@ Layout of a composed config (``conf/config.yaml`` lists the defaults)::
     train:    pretrain / finetune TrainConfig fields
     eval:     EvalConfig fields (+ whether to evaluate each pretrained expert)
     tracking: MLflow store
-    workdir, cache, seed, threads, progress, baseline, name, controls, equal_time_eval_steps, seeds, jobs
+    workdir, cache, seed, threads, progress, baseline, name, controls, equal_time_eval_steps, seeds, jobs, scratch
 """
 
 from __future__ import annotations
@@ -168,6 +168,10 @@ class PipelineConf:
     seeds: Optional[List[int]] = None
     # stages run at once on worker processes (1: in this process, one after another)
     jobs: int = 1
+    # train the experts inside the mixture from their initialisation (no pretraining): the finetune
+    # then takes every step the pretrainings would have (M x pretrain.steps + finetune.steps).
+    # The paper's Sec. 5 ablation; the controls need pretrained experts, so it takes controls=[]
+    scratch: bool = False
 
 
 CONTROLS = ("baseline", "restart", "equal_time")

@@ -102,6 +102,9 @@ def _validate_protocol(cfg: dict) -> None:
     if "equal_time" in controls and "baseline" not in controls:
         raise ConfigValidationError("controls", "equal_time continues the baseline's run: list baseline too")
     cfg["controls"] = [c for c in CONTROLS if c in controls]
+    if cfg.get("scratch") and cfg["controls"]:
+        raise ConfigValidationError("controls", "scratch=true trains the experts inside the mixture, but the controls "
+                                                "extend a pretrained expert: set controls=[]")
     if int(cfg.get("jobs") or 1) < 1:
         raise ConfigValidationError("jobs", f"must be >= 1, got {cfg.get('jobs')}")
     every = cfg.get("equal_time_eval_steps")
