@@ -177,11 +177,13 @@ def run_claims(size_name: str = "full", claims: list[str] | None = None, overrid
             tables.append(table)
             say(f"{claim}: {table['verdict']}")
             if tracker:
-                tracker.set_tags(run, {"verdict": table["verdict"]})
+                tracker.set_tags(run, {"verdict": table["verdict"][:5000]})
                 tracker.log_dict(run, table, "claim.json")
                 tracker.end_run(run, "FINISHED")
+            # after every claim, so a run stopped part-way keeps the tables of the claims it finished
+            files = write_claims_report(tables, records, size, out, seconds=time.perf_counter() - t0,
+                                        overrides=list(overrides), pending=[c for c in selected if c not in records])
         seconds = time.perf_counter() - t0
-        files = write_claims_report(tables, records, size, out, seconds=seconds, overrides=list(overrides))
     except BaseException as exc:
         if tracker:
             with contextlib.suppress(Exception):

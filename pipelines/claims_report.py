@@ -376,18 +376,20 @@ def table_markdown(t: dict[str, Any]) -> str:
 
 
 def claims_markdown(tables: list[dict[str, Any]], size: dict[str, Any], *, seconds: float | None = None,
-                    overrides: list[str] = (), plots: dict[str, str] | None = None) -> str:
+                    overrides: list[str] = (), plots: dict[str, str] | None = None, pending: list[str] = ()) -> str:
     import os
 
     cmd = " ".join(["python -m pipelines.claims", f"size={size['name']}", *overrides])
-    if len(tables) < 8:
-        cmd += " claims=" + ",".join(t["id"] for t in tables)
+    ids = [t["id"] for t in tables] + list(pending)
+    if len(ids) < 8:
+        cmd += " claims=" + ",".join(ids)
     out = ["# The paper's claims, re-measured", "",
            f"`{cmd}` on {platform.machine()} with {os.cpu_count()} cores"
            + (f", {seconds / 60:.1f} min" if seconds is not None else "") + ".",
            "Differences are paired over the test views (mean [95% CI]); whatever is chosen is chosen on validation views.", "",
            "| claim | verdict |", "|---|---|"]
     out += [f"| {t['id']}: {t['title']} | {t['verdict']} |" for t in tables]
+    out += [f"| {c}: {TITLES[c]} | not run yet (the run is still going or stopped before it) |" for c in pending]
     for t in tables:
         out += ["", f"## {t['id']}: {t['title']}", "", f"Paper: {t['paper']}.", "", table_markdown(t), "",
                 f"**Verdict: {t['verdict']}.**" + ("" if t["because"] in t["verdict"] else f" Rests on: {t['because']}.")]
@@ -431,7 +433,10 @@ def plot_fig3(records: list[dict[str, Any]], scene: str, path: Path) -> Path | N
 
 
 def write_claims_report(tables: list[dict[str, Any]], records: dict[str, list[dict[str, Any]]], size: dict[str, Any],
-                        out_dir: Path, *, seconds: float | None = None, overrides: list[str] = ()) -> dict[str, Path]:
+                        out_dir: Path, *, seconds: float | None = None, overrides: list[str] = (),
+                        pending: list[str] = ()) -> dict[str, Path]:
+    """Write claims_report.md, claims.json and the Fig. 3 plots into ``out_dir`` (``pending``: the
+    claims still to run, listed as such)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
     plots: dict[str, str] = {}
@@ -441,9 +446,9 @@ def write_claims_report(tables: list[dict[str, Any]], records: dict[str, list[di
             files[f"fig3_{scene}"] = p
             plots[scene] = p.name
     md = out_dir / "claims_report.md"
-    md.write_text(claims_markdown(tables, size, seconds=seconds, overrides=overrides, plots=plots))
+    md.write_text(claims_markdown(tables, size, seconds=seconds, overrides=overrides, plots=plots, pending=pending))
     js = out_dir / "claims.json"
-    js.write_text(json.dumps({"size": size, "seconds": seconds, "overrides": list(overrides), "claims": tables,
+    js.write_text(json.dumps({"size": size, "seconds": seconds, "overrides": list(overrides), "claims": tables, "pending": list(pending),
                               "jobs": {c: [{k: v for k, v in r.items() if k != "models"} for r in recs]
                                        for c, recs in records.items()}}, indent=2, default=str))
     files["report"] = md
