@@ -43,6 +43,7 @@ _QUEUE = None  # the worker's end of the progress queue (set by _init_worker)
 def _init_worker(queue, warm: bool) -> None:
     global _QUEUE
     _QUEUE = queue
+    _exit_with_parent()
     if queue is not None:  # the parent draws live lines: what a worker prints goes above them
         import sys
 
@@ -51,6 +52,26 @@ def _init_worker(queue, warm: bool) -> None:
         sys.stdout = sys.stderr = QueueStream(queue)
     if warm:
         _warm_worker()
+
+
+PARENT_POLL_S = 1.0
+
+
+def _exit_with_parent() -> None:
+    """End this worker when the pipeline process that started it is gone (killed with SIGKILL or
+    SIGTERM, which skip the pool's shutdown): without it, its stage trains on, an orphan using a
+    core, for up to the stage's length.  The stage's checkpoint lets a rerun resume it."""
+    import threading
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_POLL_S)
+            if os.getppid() != parent:
+                os._exit(3)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _warm_worker() -> None:

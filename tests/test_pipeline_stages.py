@@ -220,3 +220,57 @@ def test_the_workers_training_steps_reach_the_parents_stderr(base_cfg, tmp_path,
     i = [s.name for s in plan.stages].index(name) + 1
     assert f"[stage {i}/{n} {name}]  step 19/20" in err and "loss 0.05263  PSNR 29.00 dB" in err
     assert set(summary["stages"]) == {s.name for s in plan.stages}
+
+
+_ORPHAN_PARENT = """
+import multiprocessing as mp, sys, time
+from pipelines.executor import _init_worker
+
+def child():
+    _init_worker(None, False)
+    time.sleep(120)
+
+if __name__ == "__main__":
+    p = mp.get_context("spawn").Process(target=child)
+    p.start()
+    print(p.pid, flush=True)
+    time.sleep(120)
+"""
+
+
+def test_a_stage_worker_ends_when_the_pipeline_process_is_killed(tmp_path):
+    # kill -9 of `pipelines.run` skips the pool's shutdown: its workers must not train on as orphans
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN_PARENT)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    try:
+        worker = int(parent.stdout.readline())
+        time.sleep(0.5)
+        os.kill(worker, 0)  # alive while its parent is
+        parent.kill()
+        parent.wait(10)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                os.kill(worker, 0)
+            except ProcessLookupError:
+                break
+            # a zombie re-parented to init (or to this pytest) counts as gone once it is reaped
+            with open(f"/proc/{worker}/stat") as f:
+                if f.read().split(")")[-1].split()[0] == "Z":
+                    break
+            time.sleep(0.2)
+        else:
+            os.kill(worker, signal.SIGKILL)
+            raise AssertionError("the stage worker outlived its killed parent by 20 s")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
