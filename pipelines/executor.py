@@ -40,10 +40,10 @@ class _WorkerStageError(RuntimeError):
 _QUEUE = None  # the worker's end of the progress queue (set by _init_worker)
 
 
-def _init_worker(queue, warm: bool) -> None:
+def _init_worker(queue, warm: bool, parent_pid: int | None = None) -> None:
     global _QUEUE
     _QUEUE = queue
-    _exit_with_parent()
+    _exit_with_parent(parent_pid or os.getppid())
     if queue is not None:  # the parent draws live lines: what a worker prints goes above them
         import sys
 
@@ -57,13 +57,13 @@ def _init_worker(queue, warm: bool) -> None:
 PARENT_POLL_S = 1.0
 
 
-def _exit_with_parent() -> None:
-    """End this worker when the pipeline process that started it is gone (killed with SIGKILL or
-    SIGTERM, which skip the pool's shutdown): without it, its stage trains on, an orphan using a
-    core, for up to the stage's length.  The stage's checkpoint lets a rerun resume it."""
+def _exit_with_parent(parent: int) -> None:
+    """End this worker when the pipeline process ``parent`` that started it is gone (killed with
+    SIGKILL or SIGTERM, which skip the pool's shutdown): without it, its stage trains on, an orphan
+    using a core, for up to the stage's length.  The stage's checkpoint lets a rerun resume it.
+    ``parent`` comes from the parent itself: a worker re-parented before it got here would
+    otherwise take its new parent for the pipeline."""
     import threading
-
-    parent = os.getppid()
 
     def watch() -> None:
         while True:
@@ -120,7 +120,7 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
     ctx = mp.get_context(MP_START_METHOD)
     queue = ctx.Queue() if board is not None else None
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                                initargs=(queue, MP_START_METHOD != "fork")) as pool:
+                                initargs=(queue, MP_START_METHOD != "fork", os.getpid())) as pool:
         try:
             while pending or running:
                 ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),

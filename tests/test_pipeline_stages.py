@@ -223,15 +223,15 @@ def test_the_workers_training_steps_reach_the_parents_stderr(base_cfg, tmp_path,
 
 
 _ORPHAN_PARENT = """
-import multiprocessing as mp, sys, time
+import multiprocessing as mp, os, sys, time
 from pipelines.executor import _init_worker
 
-def child():
-    _init_worker(None, False)
+def child(parent):
+    _init_worker(None, False, parent)
     time.sleep(120)
 
 if __name__ == "__main__":
-    p = mp.get_context("spawn").Process(target=child)
+    p = mp.get_context("spawn").Process(target=child, args=(os.getpid(),))
     p.start()
     print(p.pid, flush=True)
     time.sleep(120)
