@@ -224,17 +224,19 @@ def _c4(records):
     for name, m in [("Top-2 mixture", top2)] + [(v, model(by[v], "baseline")) for v in by if v not in ("mixture", "single expert")]:
         d = paired(m, ref)
         dflops = (m["gflops_per_image"] - ref["gflops_per_image"]) if m and ref else None
-        dtime = (m["total_train_seconds"] - ref["total_train_seconds"]) if m and ref and m.get("total_train_seconds") is not None \
-            and ref.get("total_train_seconds") is not None else None
+        # CPU seconds of every training stage behind the model (the mixture's: all pretrainings + its
+        # finetune), not wall seconds: the same on a busy machine, as the equal-time control compares
+        dtime = (m["total_cpu_seconds"] - ref["total_cpu_seconds"]) if m and ref and m.get("total_cpu_seconds") is not None \
+            and ref.get("total_cpu_seconds") is not None else None
         f_db, t_db = _per_db(dflops, d), _per_db(dtime, d)
         entries.append((name, f_db, t_db, d))
         rows.append([name, num((m or {}).get("psnr")), fmt_diff(d), words(d), num(dflops, 3), num(dtime, 0),
                      "no gain" if math.isinf(f_db) else num(f_db, 3), "no gain" if math.isinf(t_db) else num(t_db, 0)])
         data.append({"variant": name, "psnr": (m or {}).get("psnr"), "gain": d, "delta_gflops": dflops,
-                     "delta_train_seconds": dtime, "gflops_per_db": None if math.isinf(f_db) else f_db,
-                     "train_seconds_per_db": None if math.isinf(t_db) else t_db})
+                     "delta_train_cpu_seconds": dtime, "gflops_per_db": None if math.isinf(f_db) else f_db,
+                     "train_cpu_seconds_per_db": None if math.isinf(t_db) else t_db})
     rows.insert(0, ["single expert (reference: the baseline's expert, trained like it)", num((ref or {}).get("psnr")), "", "",
-                    num((ref or {}).get("gflops_per_image"), 3) + " GFLOPs/img", num((ref or {}).get("total_train_seconds"), 0) + " s",
+                    num((ref or {}).get("gflops_per_image"), 3) + " GFLOPs/img", num((ref or {}).get("total_cpu_seconds"), 0) + " CPU s",
                     "", ""])
     moe = entries[0]
     naive = entries[1:]
@@ -243,11 +245,11 @@ def _c4(records):
     else:
         cheaper = [(n, f > moe[1], t > moe[2]) for n, f, t, _ in naive]
         both = [n for n, cf, ct in cheaper if cf and ct]
-        because = (f"Top-2 costs {moe[1]:.3f} GFLOPs/img and {moe[2]:.0f} train s per dB; it is cheaper per dB on both "
+        because = (f"Top-2 costs {moe[1]:.3f} GFLOPs/img and {moe[2]:.0f} training CPU s per dB; it is cheaper per dB on both "
                    f"than {len(both)} of {len(naive)} naive upgrades ({', '.join(both) or 'none'})")
         verdict = HOLDS if len(both) == len(naive) else f"{CAVEAT}: {because}" if both else DOES_NOT_HOLD
-    return _table("C4", ["model", "PSNR", "gain over the single expert [95% CI]", "", "+GFLOPs/img", "+train s",
-                         "GFLOPs/img per dB", "train s per dB"], rows, data, verdict, because)
+    return _table("C4", ["model", "PSNR", "gain over the single expert [95% CI]", "", "+GFLOPs/img", "+training CPU s",
+                         "GFLOPs/img per dB", "training CPU s per dB"], rows, data, verdict, because)
 
 
 def _c5(records):
@@ -449,8 +451,7 @@ def write_claims_report(tables: list[dict[str, Any]], records: dict[str, list[di
     md.write_text(claims_markdown(tables, size, seconds=seconds, overrides=overrides, plots=plots, pending=pending))
     js = out_dir / "claims.json"
     js.write_text(json.dumps({"size": size, "seconds": seconds, "overrides": list(overrides), "claims": tables, "pending": list(pending),
-                              "jobs": {c: [{k: v for k, v in r.items() if k != "models"} for r in recs]
-                                       for c, recs in records.items()}}, indent=2, default=str))
+                              "jobs": records}, indent=1, default=str))  # with every model record: the tables can be recomputed
     files["report"] = md
     files["json"] = js
     return files

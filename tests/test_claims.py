@@ -78,12 +78,12 @@ def test_c3_routing_and_pruned_parameters():
 
 
 def test_c4_cost_per_db_of_the_naive_upgrades_against_top2():
-    ref = _rec("single expert", [_m("baseline", "baseline", BASE, gflops_per_image=1.0, total_train_seconds=100.0)],
+    ref = _rec("single expert", [_m("baseline", "baseline", BASE, gflops_per_image=1.0, total_cpu_seconds=100.0)],
                variant="single expert")
-    moe = _rec("Top-2 mixture", [_m("top2", "moe", UP, gflops_per_image=1.5, total_train_seconds=300.0)], variant="mixture")
+    moe = _rec("Top-2 mixture", [_m("top2", "moe", UP, gflops_per_image=1.5, total_cpu_seconds=300.0)], variant="mixture")
 
     def variant(name, views, gflops, secs):
-        return _rec(name, [_m("baseline", "baseline", views, gflops_per_image=gflops, total_train_seconds=secs)], variant=name)
+        return _rec(name, [_m("baseline", "baseline", views, gflops_per_image=gflops, total_cpu_seconds=secs)], variant=name)
 
     # Top-2: +0.5 dB for +0.5 GFLOPs (1.0 per dB) and +200 s (400 s per dB)
     dear = variant("2x resolution", UP, 3.0, 400.0)       # +0.5 dB for +2 GFLOPs, +300 s: dearer on both
@@ -91,10 +91,10 @@ def test_c4_cost_per_db_of_the_naive_upgrades_against_top2():
     t = cr.analyse("C4", [moe, ref, dear, flat], {})
     assert t["verdict"] == cr.HOLDS
     top = next(d for d in t["data"] if d["variant"] == "Top-2 mixture")
-    assert top["gflops_per_db"] == pytest.approx(1.0) and top["train_seconds_per_db"] == pytest.approx(400.0)
+    assert top["gflops_per_db"] == pytest.approx(1.0) and top["train_cpu_seconds_per_db"] == pytest.approx(400.0)
     cheap = variant("half step", UP, 1.2, 400.0)          # +0.5 dB for +0.2 GFLOPs: cheaper in FLOPs than Top-2
     assert cr.analyse("C4", [moe, ref, dear, cheap], {})["verdict"].startswith(cr.CAVEAT)
-    no_gain = _rec("Top-2 mixture", [_m("top2", "moe", NOISY, gflops_per_image=1.5, total_train_seconds=300.0)], variant="mixture")
+    no_gain = _rec("Top-2 mixture", [_m("top2", "moe", NOISY, gflops_per_image=1.5, total_cpu_seconds=300.0)], variant="mixture")
     assert cr.analyse("C4", [no_gain, ref, dear], {})["verdict"] == cr.DOES_NOT_HOLD
 
 
