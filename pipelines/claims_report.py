@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from pipelines import stats
-from pipelines.compare import best_control, display_name
+from pipelines.compare import best_single, display_name
 
 HOLDS, NOT_SIGNIFICANT, DOES_NOT_HOLD = "holds", "not significant", "does not hold"
 CAVEAT = "holds at this scale with caveat"
@@ -127,18 +127,20 @@ def _c1(records):
     for rec in records:
         top2, base = model(rec, "top2"), model(rec, "baseline")
         d = paired(top2, base)
-        ctl = best_control(rec["models"])
+        # the paper measures against the highest expert; where that expert is undertrained (short
+        # schedules) a lower one is better, so the gain over the best single model is shown beside it
+        ctl = best_single(rec["models"])
         d_ctl = paired(top2, ctl)
         fam = rec["axes"]["family"]
         diffs.append(d)
         rows.append([fam, rec["axes"]["scene"], num((base or {}).get("psnr")), num((top2 or {}).get("psnr")), fmt_diff(d), words(d),
                      f"{FAMILY_PAPER_GAIN.get(fam, 0):+.1f}", f"{display_name(ctl['label']) if ctl else 'n/a'}: {fmt_diff(d_ctl)}"])
         data.append({"family": fam, "scene": rec["axes"]["scene"], "baseline_psnr": (base or {}).get("psnr"),
-                     "top2_psnr": (top2 or {}).get("psnr"), "gain": d, "best_control": ctl["label"] if ctl else None,
-                     "gain_vs_best_control": d_ctl})
+                     "top2_psnr": (top2 or {}).get("psnr"), "gain": d, "best_single": ctl["label"] if ctl else None,
+                     "gain_vs_best_single": d_ctl})
     verdict, because = count_verdict(diffs, "family x scene pairs (Top-2 - baseline, test views)")
     return _table("C1", ["family", "scene", "baseline PSNR", "Top-2 PSNR", "Top-2 - baseline [95% CI]", "", "paper",
-                         "vs the best control (chosen on val)"], rows, data, verdict, because)
+                         "vs the best single model (experts and controls, chosen on val)"], rows, data, verdict, because)
 
 
 def _c2(records):
