@@ -173,7 +173,7 @@ def run_claims(size_name: str = "full", claims: list[str] | None = None, overrid
                 say(f"== {claim} {job.label} (job {n}/{n_total}) ==")
                 summary = run_pipeline(cfg, parent_run_id=run, run_name=f"{claim}:{job.label}", echo=echo)
                 records[claim].append(job_record(job, summary))
-            table = analyse(claim, records[claim], size)
+            table = analyse(claim, records[claim])
             tables.append(table)
             say(f"{claim}: {table['verdict']}")
             if tracker:

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from pipelines import stats
-from pipelines.compare import best_single, display_name
+from pipelines.compare import best_single, display_name, paired_gain
 
 HOLDS, NOT_SIGNIFICANT, DOES_NOT_HOLD = "holds", "not significant", "does not hold"
 CAVEAT = "holds at this scale with caveat"
@@ -58,12 +58,7 @@ def model(rec: dict[str, Any], label: str) -> dict[str, Any] | None:
 
 def paired(a: dict[str, Any] | None, b: dict[str, Any] | None) -> dict[str, Any] | None:
     """``a - b`` per test view (None when either is missing or they differ in views)."""
-    if a is None or b is None:
-        return None
-    va, vb = a.get("test_psnr_per_view") or [], b.get("test_psnr_per_view") or []
-    if not va or len(va) != len(vb):
-        return None
-    return stats.paired_difference(va, vb)
+    return None if a is None or b is None else paired_gain(a, b)
 
 
 def words(d: dict[str, Any] | None) -> str:
@@ -117,7 +112,7 @@ def _table(claim: str, columns: list[str], rows: list[list[str]], data: list[dic
 
 
 # ---- the claims --------------------------------------------------------------------------------------------
-def analyse(claim: str, records: list[dict[str, Any]], size: dict[str, Any]) -> dict[str, Any]:
+def analyse(claim: str, records: list[dict[str, Any]]) -> dict[str, Any]:
     """The table and verdict of ``claim`` from its jobs' records (:func:`pipelines.claims.job_record`)."""
     return {"C1": _c1, "C2": _c2, "C3": _c3, "C4": _c4, "C5": _c5, "C6": _c6, "C7": _c7, "C8": _c8}[claim](records)
 

@@ -40,10 +40,10 @@ class _WorkerStageError(RuntimeError):
 _QUEUE = None  # the worker's end of the progress queue (set by _init_worker)
 
 
-def _init_worker(queue, warm: bool, parent_pid: int | None = None) -> None:
+def _init_worker(queue, warm: bool, parent_pid: int) -> None:
     global _QUEUE
     _QUEUE = queue
-    _exit_with_parent(parent_pid or os.getppid())
+    _exit_with_parent(parent_pid)
     if queue is not None:  # the parent draws live lines: what a worker prints goes above them
         import sys
 

@@ -204,22 +204,24 @@ def build_plan(cfg: dict[str, Any], *, validated: bool = False, lpips_key: dict[
     trained: list[tuple[str, str, dict[str, Any]]] = []  # (label, training stage, budget)
     pre_steps = int(pre_train["steps"])
     ft_steps = int(ft_train["steps"])
-    moe_budget = {"pretrain_steps_per_expert": pre_steps, "num_experts": M, "finetune_steps": ft_steps,
-                  "total_steps": M * pre_steps + ft_steps,
-                  "statement": f"{M} experts pretrained {pre_steps} steps each, then {ft_steps} joint finetune steps"}
+    total_steps = M * pre_steps + ft_steps
     if scratch:
-        # the same total steps, all of them joint: the finetune's schedule over M x pretrain + finetune steps,
-        # its occupancy refreshes starting when the pretraining's would (an untrained density marks all space empty)
-        ft_train = {**ft_train, "steps": M * pre_steps + ft_steps,
-                    "occupancy_start": int(pre_train.get("occupancy_start", ft_train.get("occupancy_start", 0)) or 0)}
-        moe_budget = {"pretrain_steps_per_expert": 0, "num_experts": M, "finetune_steps": M * pre_steps + ft_steps,
-                      "total_steps": M * pre_steps + ft_steps,
-                      "statement": f"{M} experts trained from their initialisation inside the mixture for "
-                                   f"{M * pre_steps + ft_steps} joint steps (= {M} x {pre_steps} + {ft_steps}), no pretraining"}
-    if scratch and "init" not in (moe.get("filter") or {}):
-        # V_D is baked from a trained expert's density; an untrained one has none to give (it would keep
-        # every point or none), so a mixture trained from scratch filters nothing unless told otherwise
-        moe = {**moe, "filter": {**(moe.get("filter") or {}), "init": "none"}}
+        # the same total steps, all of them joint: the finetune's schedule over every step, its
+        # occupancy refreshes starting when the pretraining's would (an untrained density marks all
+        # space empty); and no V_D: it is baked from a trained expert's density, which an untrained
+        # one does not have (it would keep every point or none), unless the filter is set explicitly
+        ft_train = {**ft_train, "steps": total_steps}
+        ft_train.pop("occupancy_start", None)
+        if "occupancy_start" in pre_train:
+            ft_train["occupancy_start"] = pre_train["occupancy_start"]
+        if "init" not in (moe.get("filter") or {}):
+            moe = {**moe, "filter": {**(moe.get("filter") or {}), "init": "none"}}
+        statement = (f"{M} experts trained from their initialisation inside the mixture for {total_steps} joint steps "
+                     f"(= {M} x {pre_steps} + {ft_steps}), no pretraining")
+    else:
+        statement = f"{M} experts pretrained {pre_steps} steps each, then {ft_steps} joint finetune steps"
+    moe_budget = {"pretrain_steps_per_expert": 0 if scratch else pre_steps, "num_experts": M,
+                  "finetune_steps": int(ft_train["steps"]), "total_steps": total_steps, "statement": statement}
     for k in moe["top_k"]:
         mcfg = {"top_k": int(k), "ensemble": False, "lambda_aux": float(moe["lambda_aux"]), **moe_common,
                 "gate": moe.get("gate") or {}, "filter": moe.get("filter") or {}}

@@ -38,12 +38,12 @@ def test_c1_counts_significant_gains_over_the_baseline():
         return _rec(f"{fam}/diffuse", [_m("baseline", "baseline", BASE, val=30.0), _m("top2", "moe", top2, val=31.0)],
                     family=fam, scene="diffuse")
 
-    assert cr.analyse("C1", [rec("dense", UP), rec("tensorf", UP)], {})["verdict"] == cr.HOLDS
-    mixed = cr.analyse("C1", [rec("dense", UP), rec("hash", NOISY)], {})
+    assert cr.analyse("C1", [rec("dense", UP), rec("tensorf", UP)])["verdict"] == cr.HOLDS
+    mixed = cr.analyse("C1", [rec("dense", UP), rec("hash", NOISY)])
     assert mixed["verdict"].startswith(cr.CAVEAT) and "1 of 2" in mixed["verdict"]
-    assert cr.analyse("C1", [rec("dense", DOWN), rec("hash", NOISY)], {})["verdict"] == cr.DOES_NOT_HOLD
-    assert cr.analyse("C1", [rec("dense", NOISY)], {})["verdict"] == cr.NOT_SIGNIFICANT
-    t = cr.analyse("C1", [rec("dense", UP)], {})
+    assert cr.analyse("C1", [rec("dense", DOWN), rec("hash", NOISY)])["verdict"] == cr.DOES_NOT_HOLD
+    assert cr.analyse("C1", [rec("dense", NOISY)])["verdict"] == cr.NOT_SIGNIFICANT
+    t = cr.analyse("C1", [rec("dense", UP)])
     assert t["data"][0]["gain"]["mean"] == pytest.approx(0.5) and "+0.7" in t["rows"][0]  # the paper's DVGO figure beside ours
 
 
@@ -51,10 +51,10 @@ def test_c2_needs_the_ensembles_quality_and_about_half_its_cost():
     def rec(m, top2, g2, ge):
         return _rec(f"M={m}", [_m("top2", "moe", top2, gflops_per_image=g2), _m("ensemble", "ensemble", BASE, gflops_per_image=ge)], M=m)
 
-    assert cr.analyse("C2", [rec(3, NOISY, 1.0, 2.0), rec(5, UP, 2.0, 4.0)], {})["verdict"] == cr.HOLDS
-    dear = cr.analyse("C2", [rec(3, NOISY, 1.5, 2.0)], {})  # 0.75x the ensemble: quality, not the cost
+    assert cr.analyse("C2", [rec(3, NOISY, 1.0, 2.0), rec(5, UP, 2.0, 4.0)])["verdict"] == cr.HOLDS
+    dear = cr.analyse("C2", [rec(3, NOISY, 1.5, 2.0)])  # 0.75x the ensemble: quality, not the cost
     assert dear["verdict"].startswith(cr.CAVEAT) and dear["data"][0]["gflops_ratio"] == pytest.approx(0.75)
-    assert cr.analyse("C2", [rec(3, DOWN, 1.0, 2.0)], {})["verdict"] == cr.DOES_NOT_HOLD  # -0.5 dB: never reached
+    assert cr.analyse("C2", [rec(3, DOWN, 1.0, 2.0)])["verdict"] == cr.DOES_NOT_HOLD  # -0.5 dB: never reached
 
 
 def test_a_significant_but_tiny_loss_is_not_a_loss_for_suffices_and_matters():
@@ -72,9 +72,9 @@ def test_c3_routing_and_pruned_parameters():
 
     low = {"expert0": 0.5, "expert1": 0.3, "expert2": 0.2}
     flat = {"expert0": 0.2, "expert1": 0.3, "expert2": 0.5}
-    assert cr.analyse("C3", [rec("paper", low, 80), rec("uniform", flat, 90)], {})["verdict"] == cr.HOLDS
-    assert cr.analyse("C3", [rec("paper", low, 120), rec("uniform", flat, 90)], {})["verdict"].startswith(cr.CAVEAT)
-    assert cr.analyse("C3", [rec("paper", flat, 120), rec("uniform", low, 90)], {})["verdict"] == cr.DOES_NOT_HOLD
+    assert cr.analyse("C3", [rec("paper", low, 80), rec("uniform", flat, 90)])["verdict"] == cr.HOLDS
+    assert cr.analyse("C3", [rec("paper", low, 120), rec("uniform", flat, 90)])["verdict"].startswith(cr.CAVEAT)
+    assert cr.analyse("C3", [rec("paper", flat, 120), rec("uniform", low, 90)])["verdict"] == cr.DOES_NOT_HOLD
 
 
 def test_c4_cost_per_db_of_the_naive_upgrades_against_top2():
@@ -88,23 +88,23 @@ def test_c4_cost_per_db_of_the_naive_upgrades_against_top2():
     # Top-2: +0.5 dB for +0.5 GFLOPs (1.0 per dB) and +200 s (400 s per dB)
     dear = variant("2x resolution", UP, 3.0, 400.0)       # +0.5 dB for +2 GFLOPs, +300 s: dearer on both
     flat = variant("2x MLP width", NOISY, 2.0, 150.0)     # no significant gain: infinitely dear
-    t = cr.analyse("C4", [moe, ref, dear, flat], {})
+    t = cr.analyse("C4", [moe, ref, dear, flat])
     assert t["verdict"] == cr.HOLDS
     top = next(d for d in t["data"] if d["variant"] == "Top-2 mixture")
     assert top["gflops_per_db"] == pytest.approx(1.0) and top["train_cpu_seconds_per_db"] == pytest.approx(400.0)
     cheap = variant("half step", UP, 1.2, 400.0)          # +0.5 dB for +0.2 GFLOPs: cheaper in FLOPs than Top-2
-    assert cr.analyse("C4", [moe, ref, dear, cheap], {})["verdict"].startswith(cr.CAVEAT)
+    assert cr.analyse("C4", [moe, ref, dear, cheap])["verdict"].startswith(cr.CAVEAT)
     no_gain = _rec("Top-2 mixture", [_m("top2", "moe", NOISY, gflops_per_image=1.5, total_cpu_seconds=300.0)], variant="mixture")
-    assert cr.analyse("C4", [no_gain, ref, dear], {})["verdict"] == cr.DOES_NOT_HOLD
+    assert cr.analyse("C4", [no_gain, ref, dear])["verdict"] == cr.DOES_NOT_HOLD
 
 
 def test_c5_diminishing_returns():
     k3_flat = [v + 0.02 * (i % 2) for i, v in enumerate(UP)]
     rec = _rec("M=3", [_m("top1", "moe", BASE), _m("top2", "moe", UP), _m("top3", "moe", k3_flat)], M=3)
-    assert cr.analyse("C5", [rec], {})["verdict"] == cr.HOLDS
+    assert cr.analyse("C5", [rec])["verdict"] == cr.HOLDS
     rising = [v + 1.0 for v in UP]  # k=2 -> 3 adds +1 dB, more than k=1 -> 2
     rec = _rec("M=3", [_m("top1", "moe", BASE), _m("top2", "moe", UP), _m("top3", "moe", rising)], M=3)
-    assert cr.analyse("C5", [rec], {})["verdict"] == cr.DOES_NOT_HOLD
+    assert cr.analyse("C5", [rec])["verdict"] == cr.DOES_NOT_HOLD
 
 
 def test_c6_lowest_gate_against_the_best_on_validation_and_the_other_kinds():
@@ -113,17 +113,17 @@ def test_c6_lowest_gate_against_the_best_on_validation_and_the_other_kinds():
 
     recs = [rec("default", UP, 31.0), rec("16^3", UP, 30.9, res=16), rec("64^3", UP, 31.1, res=64),
             rec("linear", BASE, 30.0, kind="linear"), rec("switch", DOWN, 29.0, kind="switch")]
-    assert cr.analyse("C6", recs, {})["verdict"] == cr.HOLDS
+    assert cr.analyse("C6", recs)["verdict"] == cr.HOLDS
     recs[1] = rec("16^3", DOWN, 30.9, res=16)  # the lowest gate loses 1 dB to the best (chosen on val: 64^3)
-    t = cr.analyse("C6", recs, {})
+    t = cr.analyse("C6", recs)
     assert t["verdict"].startswith(cr.CAVEAT) and "64^3" in t["because"]
 
 
 def test_c7_scratch_against_the_pretrained_baseline():
     pre = _rec("pretrained", [_m("baseline", "baseline", BASE), _m("top2", "moe", UP)], scratch=False)
-    assert cr.analyse("C7", [pre, _rec("scratch", [_m("top2", "moe", DOWN)], scratch=True)], {})["verdict"] == cr.HOLDS
-    assert cr.analyse("C7", [pre, _rec("scratch", [_m("top2", "moe", UP)], scratch=True)], {})["verdict"] == cr.DOES_NOT_HOLD
-    assert cr.analyse("C7", [pre, _rec("scratch", [_m("top2", "moe", NOISY)], scratch=True)], {})["verdict"] == cr.NOT_SIGNIFICANT
+    assert cr.analyse("C7", [pre, _rec("scratch", [_m("top2", "moe", DOWN)], scratch=True)])["verdict"] == cr.HOLDS
+    assert cr.analyse("C7", [pre, _rec("scratch", [_m("top2", "moe", UP)], scratch=True)])["verdict"] == cr.DOES_NOT_HOLD
+    assert cr.analyse("C7", [pre, _rec("scratch", [_m("top2", "moe", NOISY)], scratch=True)])["verdict"] == cr.NOT_SIGNIFICANT
 
 
 def test_c8_chooses_lambda_on_validation_not_on_test():
@@ -132,17 +132,17 @@ def test_c8_chooses_lambda_on_validation_not_on_test():
 
     # on "a", lambda=0 is best on the test views but 1e-3 on validation: 1e-3 is chosen and 0 is compared to it
     recs = [rec("a", 0.0, UP, 30.0), rec("a", 1e-3, BASE, 31.0), rec("b", 0.0, DOWN, 29.0), rec("b", 1e-3, BASE, 31.0)]
-    t = cr.analyse("C8", recs, {})
+    t = cr.analyse("C8", recs)
     chosen = {(d["scene"], d["lambda"]) for d in t["data"] if d["chosen"]}
     assert chosen == {("a", 1e-3), ("b", 1e-3)}
     assert t["verdict"] == cr.HOLDS and "b lambda=0" in t["because"]  # lambda=0 loses 0.5 dB on b; 1e-3 works on both
     flat = [rec("a", 0.0, NOISY, 30.0), rec("a", 1e-3, BASE, 31.0)]
-    assert cr.analyse("C8", flat, {})["verdict"].startswith(cr.CAVEAT)
+    assert cr.analyse("C8", flat)["verdict"].startswith(cr.CAVEAT)
 
 
 def test_markdown_has_a_table_and_a_verdict_per_claim():
     t = cr.analyse("C7", [_rec("p", [_m("baseline", "baseline", BASE), _m("top2", "moe", UP)], scratch=False),
-                          _rec("s", [_m("top2", "moe", DOWN)], scratch=True)], {})
+                          _rec("s", [_m("top2", "moe", DOWN)], scratch=True)])
     md = cr.claims_markdown([t], {"name": "smoke"})
     assert "## C7" in md and "Paper: Sec. 5" in md and "**Verdict: holds.**" in md and "| Top-2, experts from scratch" in md
 
