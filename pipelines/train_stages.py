@@ -69,6 +69,10 @@ def pretrain_stage(ctx: StageContext) -> dict[str, Any]:
     kwargs = known[cfg["family"]].scale_capacity({**cfg["kwargs"], "aabb": box.tolist()}, float(cfg["capacity_factor"]))
     field = build_field(cfg["family"], **kwargs)
     if cfg.get("scratch"):  # scratch=true: the expert as initialised, trained only inside the mixture
+        # at the shape a pretrained expert ends with: its own schedule (upsampling) replayed on the
+        # untrained grids, since the mixture's joint training does not replay it
+        for step in range(int(train_cfg.steps) + 1):
+            field.update_schedule(step)
         out = _save_field(ctx, field, 0, None)
         out["training"] = {"start_step": 0, "steps_run": 0, "final_step": 0, "train_seconds": 0.0, "seconds_this_run": 0.0,
                            "final": {}}

@@ -12,6 +12,7 @@ from pipelines import claims_report as cr
 from pipelines.claims import CLAIM_IDS, claim_jobs, load_size, main, run_claims
 from pipelines.config import ConfigValidationError, compose_config
 from pipelines.graph import build_plan
+from pipelines.stages import run_stage
 
 VERDICT_STARTS = (cr.HOLDS, cr.CAVEAT, cr.DOES_NOT_HOLD, cr.NOT_SIGNIFICANT)
 
@@ -243,3 +244,22 @@ def test_smoke_claims_end_to_end(tmp_path):
     again = run_claims("smoke", ["C5"], [f"workdir={tmp_path}", "threads=1"])
     assert math.isclose(again["tables"][0]["data"][1]["psnr"], result["tables"][4]["data"][1]["psnr"])
     assert json.load(open(again["files"]["json"]))["jobs"]["C5"][0]["stages_ran"] == 0
+
+
+def test_a_scratch_expert_starts_at_the_shape_its_pretraining_would_end_with(tmp_path):
+    """The mixture's joint training does not replay an expert's upsampling, so the scratch init
+    stage does: a grid grown from 1/8 of its voxels must not stay at 1/8 inside the mixture."""
+    from moenerf.fields import build_field
+    from moenerf.fields.checkpoint import load_checkpoint
+
+    cfg = compose_config(["experiment=tiny", "scratch=true", "controls=[]", "tracking=off", f"workdir={tmp_path}",
+                          "expert.kwargs.upsample_steps=[5,10,15]"])
+    plan = build_plan(cfg)
+    scene = run_stage(plan.stage("scene"), {}, str(tmp_path))
+    out = run_stage(plan.stage("init/expert0"), {"scene": scene}, str(tmp_path))
+    field, _ = load_checkpoint(tmp_path / out["files"]["checkpoint"])  # stage files are relative to the workdir
+    final = int(cfg["expert"]["kwargs"]["num_voxels"])  # expert0: capacity factor 1
+    assert field._init_kwargs["current_num_voxels"] == final
+    fresh = build_field(cfg["expert"]["family"], **{**cfg["expert"]["kwargs"], "aabb": [[-1.0] * 3, [1.0] * 3]})
+    assert fresh._init_kwargs["current_num_voxels"] == final // 8  # what the stage started from
+    assert field.num_parameters() > 4 * fresh.num_parameters()

@@ -1,12 +1,13 @@
 # @package _global_
 # What the pipelines of the claims benchmark's full size share, whatever the expert family
 # (conf/experiment/claims.yaml, claims_tensorf.yaml, claims_hash.yaml): the quick preset at 40% of its
-# steps on 64x64 views, Top-2 against the paper's baseline and the restart control (the equal-time
-# control is the main job's: docs/moe.md), so the ~40 pipelines of the full set fit about two hours.
+# steps on 64x64 views, Top-2 against the paper's baseline (the restart and equal-time controls
+# are the main job's, docs/moe.md: restart ties the baseline there), so the ~40 pipelines of the
+# full set fit about two hours.
 defaults:
   - override /scene: diffuse
 jobs: 2
-controls: [baseline, restart]
+controls: [baseline]
 data:
   resolution: 64
   num_train: 60
