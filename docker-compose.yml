@@ -115,7 +115,9 @@ services:
     environment:
       <<: *service-env
       MOENERF_WORKER_MAX_TASKS_PER_CHILD: "1"
-      MOENERF_TORCH_THREADS: ${MOENERF_TORCH_THREADS:-2}
+      # unset (empty): one stage per core of the container, the cores shared among them
+      MOENERF_WORKER_CONCURRENCY: ${MOENERF_WORKER_CONCURRENCY:-}
+      MOENERF_TORCH_THREADS: ${MOENERF_TORCH_THREADS:-}
       MOENERF_ALEXNET_WEIGHTS: /models/alexnet-owt-7be5be79.pth
     volumes:
       - work:/data/work

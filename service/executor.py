@@ -60,7 +60,7 @@ class LocalExecutor:
     def __init__(self, settings: Settings, store: JobStore, concurrency: int | None = None,
                  poll_seconds: float | None = None):
         self.settings, self.store = settings, store
-        self.concurrency = concurrency or settings.worker_concurrency
+        self.concurrency = concurrency or settings.stage_concurrency
         self.poll_seconds = poll_seconds or min(settings.dispatch_poll_seconds, 2.0)
         self.children: dict[tuple[str, str], Child] = {}
         self.early_exits: dict[tuple[str, str], int] = {}

@@ -29,10 +29,19 @@ STAGE_QUEUE = "moenerf.stages"
 CONTROL_QUEUE = "moenerf.control"
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity: a container's cpuset, ``taskset``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity call (macOS)
+        return max(1, os.cpu_count() or 1)
+
+
 class Settings(BaseSettings):
     """All knobs of the API and the workers (one object, shared by both)."""
 
-    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore")
+    # an empty variable is an unset one: compose passes `${MOENERF_X:-}` through when .env has none
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore", env_ignore_empty=True)
 
     # --- where state lives -------------------------------------------------------------
     state_dir: Path = Field(Path(".moenerf-service"), description="local state folder (embedded defaults)")
@@ -54,7 +63,8 @@ class Settings(BaseSettings):
 
     # --- workers -------------------------------------------------------------------------
     embedded_worker: bool | None = Field(None, description="embedded mode: false = the API starts no stage process")
-    worker_concurrency: int = Field(1, ge=1, le=256, description="stages at once (embedded executor, Celery pool)")
+    worker_concurrency: int | None = Field(None, ge=1, le=256,
+                                           description="stages at once (embedded executor, Celery pool); unset: the usable cores")
     worker_max_tasks_per_child: int = Field(1, ge=1, description="fresh process per stage frees its memory")
     visibility_timeout: int = Field(172800, ge=1, description="Redis redelivery delay (s); above the longest stage")
     unacked_restore_interval: int = Field(10, ge=1, description="Redis sweep period for unacked messages (s)")
@@ -64,7 +74,8 @@ class Settings(BaseSettings):
     stage_runner: str | None = Field(None, description="module:function replacing pipelines.stages.run_stage (tests)")
     dispatch_poll_seconds: float = Field(5.0, gt=0, description="period of the API's undispatched-job sweep")
     max_sweep_jobs: int = Field(64, ge=1)
-    torch_threads: int | None = Field(None, ge=1, description="torch.set_num_threads in each stage task")
+    torch_threads: int | None = Field(None, ge=1,
+                                      description="torch.set_num_threads in each stage task; unset: the cores / the concurrency")
 
     @field_validator("state_dir", "workdir", "data_root", "conf_dir", mode="after")
     @classmethod
@@ -73,6 +84,18 @@ class Settings(BaseSettings):
         return None if value is None else Path(os.path.abspath(os.path.expanduser(value)))
 
     # --- resolved values (embedded defaults filled in) -----------------------------------
+    @property
+    def stage_concurrency(self) -> int:
+        """Stages at once: ``worker_concurrency``, or one per core this process may use (the
+        pipelines' measured split on 2 cores: two stages of one thread beat one of two,
+        conf/experiment/quick.yaml)."""
+        return int(self.worker_concurrency or usable_cores())
+
+    @property
+    def stage_threads(self) -> int:
+        """Torch threads of each stage: ``torch_threads``, or the cores shared among the stages."""
+        return int(self.torch_threads or max(1, usable_cores() // self.stage_concurrency))
+
     @property
     def db_url(self) -> str:
         return self.database_url or f"sqlite:///{self.state_dir / 'jobs.sqlite'}"

@@ -52,10 +52,9 @@ def main(argv: list[str]) -> int:
             print(__doc__, file=sys.stderr)
             return 64
         job_id, name, round_ = argv[1], argv[2], int(argv[3])
-        if settings.torch_threads:
-            import torch
+        import torch
 
-            torch.set_num_threads(settings.torch_threads)
+        torch.set_num_threads(settings.stage_threads)
 
         def tracking():
             return stage_tracking(settings, store, job_id) if settings.tracking_enabled else None

@@ -58,7 +58,7 @@ def celery_config(settings: Settings) -> dict[str, Any]:
         task_reject_on_worker_lost=True,
         worker_prefetch_multiplier=1,
         worker_max_tasks_per_child=settings.worker_max_tasks_per_child,
-        worker_concurrency=settings.worker_concurrency,
+        worker_concurrency=settings.stage_concurrency,  # a `--concurrency` on the command line wins
         task_track_started=True,
         task_serializer="json",
         result_serializer="json",
@@ -158,10 +158,9 @@ def _tracking(job_id: str):
 @celery_app.task(name=RUN_STAGE, bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None)
 def run_stage_task(self, job_id: str, name: str, round_: int) -> dict[str, Any]:
     owner = f"{socket.gethostname()}:{os.getpid()}:{self.request.id}"
-    if settings.torch_threads:
-        import torch  # inside the pool process, after fork
+    import torch  # inside the pool process, after fork
 
-        torch.set_num_threads(settings.torch_threads)
+    torch.set_num_threads(settings.stage_threads)
     result = execute_stage(store(), settings, job_id, name, round_, owner, runner=get_stage_runner(),
                            tracking=_tracking(job_id), on_cancel=lambda: _close_quietly(job_id),
                            interrupt=_in_pool_child)

@@ -206,3 +206,30 @@ def test_settings_read_the_documented_names(monkeypatch):
     assert s.visibility_timeout == 123 and s.broker_url == "redis://example:6379/0"
     assert not s.is_embedded and not s.runs_embedded_worker
     assert set(s.to_env()) <= set(env_names())
+
+
+def test_stages_at_once_and_threads_follow_the_cores(monkeypatch):
+    """Unset, a worker runs one stage per usable core with the cores shared among them (both
+    cores busy on 2 cores); set, either knob wins; an empty variable (compose's `${X:-}`) is unset."""
+    from service import settings as settings_mod
+    from service.settings import Settings
+    from service.worker import celery_config
+
+    monkeypatch.setattr(settings_mod, "usable_cores", lambda: 8)
+    monkeypatch.setenv("MOENERF_WORKER_CONCURRENCY", "")
+    monkeypatch.setenv("MOENERF_TORCH_THREADS", "")
+    s = Settings()
+    assert (s.worker_concurrency, s.torch_threads) == (None, None)
+    assert (s.stage_concurrency, s.stage_threads) == (8, 1)
+    assert celery_config(s)["worker_concurrency"] == 8
+    monkeypatch.setenv("MOENERF_WORKER_CONCURRENCY", "2")
+    assert (Settings().stage_concurrency, Settings().stage_threads) == (2, 4)
+    monkeypatch.setenv("MOENERF_TORCH_THREADS", "3")
+    assert (Settings().stage_concurrency, Settings().stage_threads) == (2, 3)
+    monkeypatch.setattr(settings_mod, "usable_cores", lambda: 1)
+    monkeypatch.delenv("MOENERF_WORKER_CONCURRENCY")
+    monkeypatch.delenv("MOENERF_TORCH_THREADS")
+    assert (Settings().stage_concurrency, Settings().stage_threads) == (1, 1)
+    # the image leaves the pool size to the settings (a `--concurrency` would pin it to one value)
+    cmd = next(line for line in (ROOT / "docker" / "Dockerfile.worker").read_text().splitlines() if line.startswith("CMD"))
+    assert "--concurrency" not in cmd and "service.worker" in cmd
