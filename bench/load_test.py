@@ -87,7 +87,7 @@ def start_server(args, tmp: Path):
     if args.database_url:
         env["MOENERF_DATABASE_URL"] = args.database_url
     factory = "service.testing:fake_app" if args.planner == "fake" else None
-    proc: Proc = start_api(service_env(env), port, tmp, factory=factory)
+    proc: Proc = start_api(service_env(env), port, tmp, factory=factory, uvicorn_args=["--http", args.http, "--loop", args.loop])
     return proc, f"http://127.0.0.1:{port}"
 
 
@@ -223,6 +223,12 @@ def main() -> int:
     p.add_argument("--token", default=TOKEN)
     p.add_argument("--redis", help="broker+results URL for the started API (default: embedded SQLite broker)")
     p.add_argument("--database-url", help="job store of the started API (default: SQLite)")
+    # not dependencies: on the shared 2-core machine neither changed the API's CPU per request
+    # beyond the run-to-run spread (8.3-11.2 ms, docs/service.md "Load"); pip install them to try
+    p.add_argument("--http", choices=["auto", "h11", "httptools"], default="auto",
+                   help="uvicorn's HTTP parser (auto: httptools when installed, else h11)")
+    p.add_argument("--loop", choices=["auto", "asyncio", "uvloop"], default="auto",
+                   help="uvicorn's event loop (auto: uvloop when installed, else asyncio)")
     args = p.parse_args()
     if args.distinct is None:
         args.distinct = args.requests
@@ -256,7 +262,8 @@ def main() -> int:
     exactly_one = (len(unique_ids) == len(ids) and res["mismatched"] == 0
                    and (args.url is not None or sorted(res["listed"]) == sorted(unique_ids)))
     print(f"load test: {args.clients} concurrent clients, planner={args.planner}, {args.distinct} distinct configs, "
-          f"broker={'redis' if args.redis else 'none (embedded mode)'}, store={'postgresql' if args.database_url else 'sqlite'}")
+          f"broker={'redis' if args.redis else 'none (embedded mode)'}, store={'postgresql' if args.database_url else 'sqlite'}, "
+          f"uvicorn --http {args.http} --loop {args.loop}")
     print(f"  submissions accepted : {len(first)} in {res['wall']:.1f} s ({len(first) / res['wall']:.1f}/s), "
           f"errors: {res['errors'] or 'none'}; resent after a dropped connection: {res['transport_retries']}")
     print(f"  submit latency       : p50 {percentile(first, 50) * 1000:.0f} ms, p99 {percentile(first, 99) * 1000:.0f} ms, "

@@ -250,11 +250,12 @@ def start_worker(env: dict[str, str], name: str, log_dir: Path, concurrency: int
 
 
 def start_api(env: dict[str, str], port: int, log_dir: Path, name: str = "api", timeout: float = 90.0,
-              factory: str | None = None) -> Proc:
+              factory: str | None = None, uvicorn_args: list[str] = ()) -> Proc:
     import httpx
 
     target = ["--factory", factory] if factory else ["service.app:app"]
-    cmd = [sys.executable, "-m", "uvicorn", *target, "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"]
+    cmd = [sys.executable, "-m", "uvicorn", *target, "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
+           *uvicorn_args]
     proc = Proc(cmd, env, log_dir / f"{name}.log")
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
