@@ -55,7 +55,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from moenerf import cost
-from moenerf.fields.encoding import MLP, DenseGrid, positional_encoding, positional_encoding_dim, weighted_row_gather
+from moenerf.fields.encoding import MLP, DenseGrid, positional_encoding, positional_encoding_dim, trilinear_corners, weighted_row_gather
 
 GATE_KINDS = ("grid", "linear", "switch")
 GRID_KINDS = ("dense", "factorized", "hash")
@@ -282,23 +282,13 @@ class DenseTable(nn.Module):
         self.table = nn.Parameter(table)
 
     def corners(self, xn: Tensor) -> tuple[Tensor, Tensor]:
-        """Rows [P, 8] of the 8 vertices of each point's cell and their trilinear weights [P, 8]."""
-        dtype, device = self.table.dtype, xn.device
-        xn = xn.to(dtype)
-        inside = (xn.abs() <= 1.0).all(dim=-1).to(dtype)
-        size = torch.tensor(self.shape, dtype=dtype, device=device)
-        u = (xn.clamp(-1.0, 1.0) + 1.0) * 0.5 * (size - 1.0)  # vertex units
-        base = torch.minimum(u.floor(), size - 2.0)  # the last vertex interpolates from its cell
-        f = u - base
-        base = base.long()
-        nx, ny, nz = self.shape
-        origin = (base[:, 0] * ny + base[:, 1]) * nz + base[:, 2]
-        offsets = torch.tensor([(i * ny + j) * nz + k for i in (0, 1) for j in (0, 1) for k in (0, 1)], device=device)
-        wx = torch.stack([1.0 - f[:, 0], f[:, 0]], -1) * inside[:, None]
-        wy = torch.stack([1.0 - f[:, 1], f[:, 1]], -1)
-        wz = torch.stack([1.0 - f[:, 2], f[:, 2]], -1)
-        w = (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(-1, 8)
-        return origin[:, None] + offsets, w
+        """Rows [P, 8] of the 8 vertices of each point's cell and their trilinear weights [P, 8]:
+        :func:`~moenerf.fields.encoding.trilinear_corners` on the point clamped into the box, with
+        zero weights for a point outside it (a gate reads nothing there, not a blend with zero)."""
+        xn = xn.to(self.table.dtype)
+        inside = (xn.abs() <= 1.0).all(dim=-1).to(xn.dtype)
+        idx, w = trilinear_corners(xn.clamp(-1.0, 1.0), self.shape)
+        return idx, w * inside[:, None]
 
     def forward(self, xn: Tensor) -> Tensor:
         """xn: [P, 3] in [-1, 1] -> [P, C]."""
