@@ -54,3 +54,25 @@ def test_the_training_step_bench_prints_both_codes_and_their_ratio():
         assert cpu_ms > 0 and 0 < psnr < 100
     ratio = float(out.stdout.split("ms: ")[-1].split("x less")[0])
     assert 0.05 < ratio < 20
+
+
+@pytest.mark.slow  # inductor compiles the dense field's step in a subprocess: ~30 s
+def test_the_compile_bench_prints_the_compiled_to_eager_ratio_or_why_not():
+    import shutil
+
+    out = subprocess.run(
+        [sys.executable, "bench/bench_compile.py", "--families", "dense", "--rays", "16", "--samples", "4",
+         "--repeats", "1", "--rounds", "1"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.splitlines()
+    header = next(line for line in lines if line.startswith("family"))
+    row = next(line for line in lines if line.startswith("dense"))
+    if shutil.which("g++") or shutil.which("c++"):
+        names = [c.strip() for c in header.split("  ") if c.strip()]
+        cells = [c.strip() for c in row.split("  ") if c.strip()]
+        assert 0.05 < float(cells[names.index("compiled / eager")]) < 20
+        assert float(cells[names.index("max |rgb diff|")]) < 1e-4  # the same function, to float32 rounding
+    else:
+        assert "compile failed" in row
