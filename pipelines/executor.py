@@ -145,7 +145,7 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
                         raise StageFailed(exc.stage, RuntimeError(exc.text)) from None
                     outputs[spec.name] = out
                     if board is not None:
-                        board.event("end", spec.name)  # its last events may still be queued: drop them
+                        board.finish(queue, spec.name)  # its start shown; later events of it dropped
                         with board.above():
                             on_done(spec.name, out, time.perf_counter() - t0)
                     else:

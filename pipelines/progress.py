@@ -239,6 +239,7 @@ class Board:
         self._last_line: dict[str, float] = {}
         self._drawn = 0  # lines of the live block now on the terminal
         self._ended: set[str] = set()  # a late event of a finished stage is dropped
+        self._begun: set[str] = set()
 
     def event(self, kind: str, name: str, *args: Any) -> None:
         if kind == "print":  # a line a worker printed
@@ -249,6 +250,7 @@ class Board:
         if name in self._ended:
             return
         if kind == "begin":
+            self._begun.add(name)
             index, count, total = args
             st = self._stages[name] = StageClock(index, count, name, total, self.clock)
             self._text[name] = f"{st.prefix()} started"
@@ -278,6 +280,23 @@ class Board:
             except (_queue.Empty, OSError, ValueError, EOFError):
                 return
             self.event(*event)
+
+    def finish(self, queue: Any, name: str, timeout_s: float = 2.0) -> None:
+        """``name`` ended: show what is queued, first waiting (up to ``timeout_s``) for its own
+        "begin" -- the worker sent it before its result, but through another pipe, so a stage of
+        a few milliseconds (one served from the cache) can finish before its start is read --
+        then drop whatever of it comes later."""
+        import queue as _queue
+
+        self.drain(queue)
+        deadline = self.clock() + timeout_s
+        while name not in self._begun and self.clock() < deadline:
+            try:
+                event = queue.get(timeout=max(0.01, deadline - self.clock()))
+            except (_queue.Empty, OSError, ValueError, EOFError):
+                break
+            self.event(*event)
+        self.event("end", name)
 
     @contextlib.contextmanager
     def above(self) -> Iterator[None]:

@@ -166,3 +166,23 @@ def test_what_a_worker_prints_goes_above_the_live_lines():
     assert text.endswith("\x1b[1F\x1b[Jmoenerf: resuming from step 20 of 30\n\x1b[2K[stage 2/9 pretrain/expert0] started\n"
                          "\x1b[1F\x1b[Jsecond line\n\x1b[2K[stage 2/9 pretrain/expert0] started\n")
     assert "partial" not in text and not stream.isatty()
+
+
+def test_board_finish_waits_for_a_late_start_then_drops_what_follows():
+    """A stage served from the cache can end before its "begin" crosses the progress pipe: the
+    board still shows its start, and an event of it arriving after the end is dropped."""
+    import queue
+    import threading
+
+    out = io.StringIO()
+    board = progress.Board(out, live=False, every_s=0.0)
+    q: queue.Queue = queue.Queue()
+    threading.Timer(0.05, lambda: q.put(("begin", "evaluate/top2", 7, 9, None))).start()
+    board.finish(q, "evaluate/top2")
+    assert "[stage 7/9 evaluate/top2] started" in out.getvalue()
+    board.drain(q)
+    q.put(("begin", "evaluate/top2", 7, 9, None))
+    board.drain(q)
+    assert out.getvalue().count("evaluate/top2") == 1
+    board.finish(q, "never/started", timeout_s=0.05)  # no start ever comes: bounded, not a hang
+    assert "never/started" not in out.getvalue()
