@@ -239,7 +239,6 @@ class Board:
         self._last_line: dict[str, float] = {}
         self._drawn = 0  # lines of the live block now on the terminal
         self._ended: set[str] = set()  # a late event of a finished stage is dropped
-        self._begun: set[str] = set()
 
     def event(self, kind: str, name: str, *args: Any) -> None:
         if kind == "print":  # a line a worker printed
@@ -250,7 +249,6 @@ class Board:
         if name in self._ended:
             return
         if kind == "begin":
-            self._begun.add(name)
             index, count, total = args
             st = self._stages[name] = StageClock(index, count, name, total, self.clock)
             self._text[name] = f"{st.prefix()} started"
@@ -270,32 +268,26 @@ class Board:
             if self.live:
                 self._redraw()
 
-    def drain(self, queue: Any) -> None:
-        """Show every event waiting in ``queue`` (without waiting for more)."""
+    def drain(self, queue: Any, *, until_ended: str | None = None, timeout_s: float = 2.0) -> None:
+        """Show every event waiting in ``queue``; with ``until_ended``, first wait (up to
+        ``timeout_s``) for that stage's own "end" if it has not come yet."""
         import queue as _queue
 
+        deadline = self.clock() + timeout_s
         while True:
+            wait = until_ended is not None and until_ended not in self._ended and self.clock() < deadline
             try:
-                event = queue.get_nowait()
+                event = queue.get(timeout=max(0.01, deadline - self.clock())) if wait else queue.get_nowait()
             except (_queue.Empty, OSError, ValueError, EOFError):
                 return
             self.event(*event)
 
     def finish(self, queue: Any, name: str, timeout_s: float = 2.0) -> None:
-        """``name`` ended: show what is queued, first waiting (up to ``timeout_s``) for its own
-        "begin" -- the worker sent it before its result, but through another pipe, so a stage of
-        a few milliseconds (one served from the cache) can finish before its start is read --
-        then drop whatever of it comes later."""
-        import queue as _queue
-
-        self.drain(queue)
-        deadline = self.clock() + timeout_s
-        while name not in self._begun and self.clock() < deadline:
-            try:
-                event = queue.get(timeout=max(0.01, deadline - self.clock()))
-            except (_queue.Empty, OSError, ValueError, EOFError):
-                break
-            self.event(*event)
+        """``name``'s result came back: show all it reported first.  Its events cross another pipe
+        than its result, so a stage of a few milliseconds (one served from the cache) can return
+        before its start or its last steps are read; the worker's own "end" closes them, so wait
+        for that (up to ``timeout_s``), then drop whatever of the stage comes later."""
+        self.drain(queue, until_ended=name, timeout_s=timeout_s)
         self.event("end", name)
 
     @contextlib.contextmanager

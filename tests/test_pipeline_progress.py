@@ -169,20 +169,28 @@ def test_what_a_worker_prints_goes_above_the_live_lines():
 
 
 def test_board_finish_waits_for_a_late_start_then_drops_what_follows():
-    """A stage served from the cache can end before its "begin" crosses the progress pipe: the
-    board still shows its start, and an event of it arriving after the end is dropped."""
+    """A stage served from the cache can return before its events cross the progress pipe: the
+    board still shows its start and last step (up to the worker's own "end"), and an event of it
+    arriving after that is dropped."""
     import queue
     import threading
 
     out = io.StringIO()
     board = progress.Board(out, live=False, every_s=0.0)
     q: queue.Queue = queue.Queue()
-    threading.Timer(0.05, lambda: q.put(("begin", "evaluate/top2", 7, 9, None))).start()
+
+    def worker_events():
+        q.put(("begin", "evaluate/top2", 7, 9, 20))
+        q.put(("log", "evaluate/top2", 20, {"loss": 0.05, "psnr": 29.0}))
+        q.put(("end", "evaluate/top2"))
+
+    threading.Timer(0.05, worker_events).start()
     board.finish(q, "evaluate/top2")
     assert "[stage 7/9 evaluate/top2] started" in out.getvalue()
+    assert "step 20/20" in out.getvalue()
     board.drain(q)
     q.put(("begin", "evaluate/top2", 7, 9, None))
     board.drain(q)
-    assert out.getvalue().count("evaluate/top2") == 1
+    assert out.getvalue().count("evaluate/top2") == 2  # its start and its last step, nothing later
     board.finish(q, "never/started", timeout_s=0.05)  # no start ever comes: bounded, not a hang
     assert "never/started" not in out.getvalue()
