@@ -10,8 +10,8 @@ Phases, each in a fresh state folder (so no phase reuses another's stage cache):
 2. concurrent: the same jobs, at most ``--at-once`` in flight (a new one is submitted as one
    ends); prints both wall times and their ratio (the acceptance bound is 1.5);
 3. kills: ``--kill-rounds`` rounds; each submits a job, waits until one of its training stages
-   has written a checkpoint, then SIGKILLs (alternately) the process running that stage or the
-   API, restarts what the docs say to restart (the API; in stack mode a killed worker too),
+   has written a checkpoint, then SIGKILLs (alternately) the process running that stage (the
+   holder of its lease; in stack mode the Celery workers) or the API, restarts what the docs say to restart (the API; in stack mode a killed worker too),
    and waits for the job.  A stage process killed must resume from its checkpoint (attempt 2,
    start step > 0); after an API kill the stage goes on in its own process (attempt 1).
 
@@ -33,6 +33,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from service.testing import stage_holders  # noqa: E402 - after the path
 
 TOKEN = "soak-token-0123456789abcdef"
 KILL_OVERRIDES = ["train.pretrain.steps=300", "train.pretrain.checkpoint_every=20"]
@@ -62,6 +64,7 @@ class Service:
         from service.testing import free_port, service_env
 
         self.args, self.folder = args, folder
+        self.db_url = database_url or f"sqlite:///{folder / 'state' / 'jobs.sqlite'}"
         folder.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
@@ -166,14 +169,11 @@ def kill_rounds(svc: Service, rounds: int, timeout: float) -> list[str]:
         name = checkpointed_stage(svc, job_id, timeout)
         target = "stage" if i % 2 == 0 else "api"
         if target == "stage":
-            marker = "service.stage_process" if svc.args.mode == "embedded" else "celery"
-            pids = [p for p, cmd in stage_processes(marker, svc.folder).items() if job_id in cmd]
             if svc.args.mode == "stack":  # the whole worker: its pool child dies with it
                 for w in svc.workers:
                     w.kill()
-            else:
-                for pid in pids:
-                    os.kill(pid, signal.SIGKILL)
+            else:  # the stage process: the holder of the stage's lease (a fork of the stage server)
+                os.kill(stage_holders(svc.db_url, job_id)[name], signal.SIGKILL)
         else:
             svc.api.kill()
         t_kill = time.monotonic()

@@ -5,10 +5,12 @@ Why not Celery here: with a SQLite broker and result store, Celery joins chords 
 contend until a retry gives up with ``database is locked``, and a prefork pool forks a
 process that may hold SQLite's mutex (a child hung at 0 % CPU).  The job database already
 says everything a scheduler needs (which stages succeeded, which are running and under
-whose lease), so this thread in the API process reads it and starts each ready stage as
-``python -m service.stage_process`` (:mod:`subprocess`: fork + exec, a fresh interpreter;
-nothing of the API's state, SQLite connections included, reaches the stage).  Stack mode
-keeps Celery (:mod:`service.worker`), with the same stage execution (:mod:`service.execution`).
+whose lease), so this thread in the API process reads it and starts each ready stage in a
+process of its own, forked by the stage server (:mod:`service.stage_process`): a process
+this executor starts with :mod:`subprocess` (fork + exec, a fresh interpreter; nothing of
+the API's state, SQLite connections included, reaches it), which imports torch and MLflow
+once and holds no connection when it forks.  Stack mode keeps Celery
+(:mod:`service.worker`), with the same stage execution (:mod:`service.execution`).
 
 Rules of one pass (:meth:`LocalExecutor.tick`, run every ``poll_seconds`` and whenever a
 stage process exits or a job is submitted):
@@ -27,6 +29,7 @@ stage process exits or a job is submitted):
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import signal
@@ -34,9 +37,11 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
-from service.execution import holder_alive
+from service.execution import holder_alive, process_alive
 from service.results import collect_results
 from service.settings import Settings
 from service.stage_process import EXIT_WAIT
@@ -45,17 +50,111 @@ from service.store import JobStore
 log = logging.getLogger("service.executor")
 
 
+class ServerGone(RuntimeError):
+    """The stage server exited; ``status`` is its exit status."""
+
+    def __init__(self, status: int | None):
+        super().__init__(f"the stage server exited with status {status}")
+        self.status = status
+
+
 @dataclass
 class Child:
-    proc: subprocess.Popen
+    """A stage process (a child of the stage server, so its status comes from the server)."""
+
+    pid: int
     job_id: str
     task: str  # a stage name, or "close"
     key: str | None
+    server: StageServer
     started: float = field(default_factory=time.monotonic)
+    returncode: int | None = None  # as subprocess gives it: exit code, or -signal
+
+    def poll(self) -> int | None:
+        if self.returncode is None and not self.server.alive() and not process_alive(self.pid):
+            self.returncode = -signal.SIGKILL  # its server died first: the status is lost; treat it as killed
+        return self.returncode
+
+
+class StageServer:
+    """``python -m service.stage_process serve`` and the pipe to it: :meth:`fork` asks it for a
+    stage process; a reader thread records each one's exit status and calls ``on_exit``."""
+
+    def __init__(self, env: dict[str, str], log_path: Path, on_exit: Callable[[], None]):
+        self.on_exit = on_exit
+        with open(log_path, "ab") as out:
+            # fork + exec in C (no preexec_fn): no Python code, lock or connection of the API runs in the child
+            self.proc = subprocess.Popen([sys.executable, "-m", "service.stage_process", "serve"], env=env,
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=out,
+                                         start_new_session=True, close_fds=True)
+        self._lock = threading.Lock()
+        self._next_id = 0
+        self._forked: dict[int, int] = {}  # request id -> pid
+        self._answered = threading.Condition(self._lock)
+        self._status: dict[int, int] = {}  # pid -> status, until its Child collects it
+        self.children: dict[int, Child] = {}
+        threading.Thread(target=self._read, name="moenerf-stage-server", daemon=True).start()
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def fork(self, args: list[str], timeout: float = 300.0) -> int:
+        """The pid of a new stage process running ``args``.  The first request waits for the
+        server's imports (a few seconds); raises :class:`ServerGone` if it exits meanwhile."""
+        with self._lock:
+            self._next_id += 1
+            ident = self._next_id
+        try:
+            self.proc.stdin.write((json.dumps({"id": ident, "args": args}) + "\n").encode())
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError, ValueError):
+            raise ServerGone(self.proc.poll()) from None
+        deadline = time.monotonic() + timeout
+        with self._answered:
+            while ident not in self._forked:
+                if not self.alive() or time.monotonic() > deadline:
+                    raise ServerGone(self.proc.poll())
+                self._answered.wait(0.5)
+            return self._forked.pop(ident)
+
+    def adopt(self, child: Child) -> None:
+        with self._lock:
+            self.children[child.pid] = child
+            if child.pid in self._status:  # it ended before it was adopted
+                child.returncode = self._status.pop(child.pid)
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            message = json.loads(line)
+            with self._answered:
+                if "id" in message:
+                    self._forked[message["id"]] = message["pid"]
+                    self._answered.notify_all()
+                    continue
+                child = self.children.pop(message["pid"], None)
+                if child is None:
+                    self._status[message["pid"]] = message["status"]
+                else:
+                    child.returncode = message["status"]
+            self.on_exit()
+        self.proc.wait()
+        with self._answered:
+            self._answered.notify_all()
+        self.on_exit()
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Close the pipe (the server exits; stage processes still running go on)."""
+        with contextlib.suppress(OSError, ValueError):
+            self.proc.stdin.close()
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(10)
 
 
 class LocalExecutor:
-    """Runs queued jobs' stages in spawned processes; one instance per state folder."""
+    """Runs queued jobs' stages in processes of the stage server; one instance per state folder."""
 
     def __init__(self, settings: Settings, store: JobStore, concurrency: int | None = None,
                  poll_seconds: float | None = None):
@@ -70,10 +169,12 @@ class LocalExecutor:
         self._thread: threading.Thread | None = None
         self._env = {**os.environ, **settings.to_env(), "PYTHONUNBUFFERED": "1"}
         self._log_path = settings.state_dir / "worker.log"
+        self._server: StageServer | None = None
 
     # ---- lifecycle ------------------------------------------------------------------------------
 
     def start(self) -> None:
+        self._server_for_spawn()  # its imports overlap with the first submissions
         self._thread = threading.Thread(target=self._run, name="moenerf-executor", daemon=True)
         self._thread.start()
         log.info("embedded executor started: %d stage process(es) at once, log %s", self.concurrency, self._log_path)
@@ -86,22 +187,28 @@ class LocalExecutor:
 
     def stop(self, grace: float = 30.0) -> None:
         """Stop starting stages; SIGTERM the running ones (their MLflow runs end KILLED, their
-        checkpoints stay: the next API resumes them), SIGKILL what is left after ``grace``."""
+        checkpoints stay: the next API resumes them), SIGKILL what is left after ``grace``,
+        then stop the stage server."""
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
             self._thread.join(30)
         for child in list(self.children.values()):
             with contextlib.suppress(ProcessLookupError):
-                child.proc.send_signal(signal.SIGTERM)
+                os.kill(child.pid, signal.SIGTERM)
         deadline = time.monotonic() + grace
-        for child in list(self.children.values()):
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                child.proc.wait(max(0.1, deadline - time.monotonic()))
-            if child.proc.poll() is None:
-                child.proc.kill()
-                child.proc.wait(10)
+        while any(c.poll() is None for c in self.children.values()) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        for child in self.children.values():
+            if child.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(child.pid, signal.SIGKILL)
+        deadline = time.monotonic() + 10
+        while any(c.poll() is None for c in self.children.values()) and time.monotonic() < deadline:
+            time.sleep(0.1)
         self.children.clear()
+        if self._server is not None:
+            self._server.close()
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -147,24 +254,31 @@ class LocalExecutor:
     def _stage_slots(self) -> int:
         return self.concurrency - sum(1 for c in self.children.values() if c.task != "close")
 
-    def _spawn(self, job_id: str, task: str, key: str | None, args: list[str]) -> None:
-        cmd = [sys.executable, "-m", "service.stage_process", *args]
-        # fork + exec in C (no preexec_fn): no Python code, lock or connection of the API runs in the child
-        with open(self._log_path, "ab") as out:
-            proc = subprocess.Popen(cmd, env=self._env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    start_new_session=True, close_fds=True)
-        child = Child(proc, job_id, task, key)
-        self.children[(job_id, task)] = child
-        threading.Thread(target=self._watch, args=(child,), name="moenerf-stage-watch", daemon=True).start()
-        log.info("job %s: %s started (pid %d)", job_id, task, proc.pid)
+    def _server_for_spawn(self) -> StageServer:
+        if self._server is None or not self._server.alive():
+            if self._server is not None:
+                log.warning("the stage server exited with status %s; starting another (see %s)",
+                            self._server.proc.poll(), self._log_path)
+            self._server = StageServer(self._env, self._log_path, self._wake.set)
+        return self._server
 
-    def _watch(self, child: Child) -> None:
-        child.proc.wait()
-        self._wake.set()
+    def _spawn(self, job_id: str, task: str, key: str | None, args: list[str]) -> None:
+        server = self._server_for_spawn()
+        try:
+            pid = server.fork(args)
+        except ServerGone as exc:  # counted like a stage process that could not start its stage
+            log.warning("job %s: %s not started: %s", job_id, task, exc)
+            if task != "close":
+                self._count_early_exit((job_id, task), job_id, task, f"{exc} (see worker.log)")
+            return
+        child = Child(pid, job_id, task, key, server)
+        server.adopt(child)
+        self.children[(job_id, task)] = child
+        log.info("job %s: %s started (pid %d)", job_id, task, pid)
 
     def _reap(self) -> None:
         for ident, child in list(self.children.items()):
-            rc = child.proc.poll()
+            rc = child.poll()
             if rc is None:
                 continue
             del self.children[ident]
@@ -185,12 +299,16 @@ class LocalExecutor:
             self._early_exit(ident, child, rc)
 
     def _early_exit(self, ident: tuple[str, str], child: Child, rc: int) -> None:
-        job = self.store.get_job(child.job_id)
-        stage = next((st for st in job.stages if st.name == child.task), None)
+        self._count_early_exit(ident, child.job_id, child.task,
+                               f"the process of stage {child.task} exited with status {rc}")
+
+    def _count_early_exit(self, ident: tuple[str, str], job_id: str, task: str, why: str) -> None:
+        job = self.store.get_job(job_id)
+        stage = next((st for st in job.stages if st.name == task), None)
         if job.state not in ("queued", "running") or stage is None or stage.state in ("failed", "succeeded"):
             return  # the stage failed the job itself (exit 2), or the job ended meanwhile
         count = self.early_exits[ident] = self.early_exits.get(ident, 0) + 1
         if count >= self.settings.stage_max_attempts:
-            reason = f"the process of stage {child.task} exited with status {rc} {count} times (see worker.log)"
-            self.store.fail_stage(child.job_id, child.task, reason)
-            log.error("job %s: %s", child.job_id, reason)
+            reason = f"{why} {count} times (see worker.log)"
+            self.store.fail_stage(job_id, task, reason)
+            log.error("job %s: %s", job_id, reason)

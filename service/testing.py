@@ -152,6 +152,26 @@ PG_ADMIN_URL = os.environ.get("MOENERF_TEST_PG", "postgresql+psycopg://postgres@
 REDIS_URL = os.environ.get("MOENERF_TEST_REDIS", "redis://127.0.0.1:6379")
 
 
+def stage_holders(db_url: str, job_id: str) -> dict[str, int]:
+    """Stage name -> pid of the process on this host that holds the stage's lease, for the
+    running stages of ``job_id``.  A stage process is a fork of the stage server, so its
+    command line does not name its stage; its lease does (``host:pid:nonce``)."""
+    from service.store import JobStore
+
+    store = JobStore(db_url)
+    try:
+        holders = {}
+        for stage in store.get_job(job_id).stages:
+            held = store.lock_owner(stage.key) if stage.state == "running" else None
+            if held is not None:
+                host, pid, _nonce = held[0].rsplit(":", 2)
+                if host == socket.gethostname():
+                    holders[stage.name] = int(pid)
+        return holders
+    finally:
+        store.dispose()
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -1,6 +1,6 @@
 """The embedded mode (no server at all): ``uvicorn`` with nothing configured runs the stage
-graph itself, one spawned process per stage, and keeps every record in SQLite files of the
-state folder.  Tested: concurrent jobs all succeed; a stage process SIGKILLed mid-stage is
+graph itself, one process per stage (forked by its stage server), and keeps every record in
+SQLite files of the state folder.  Tested: concurrent jobs all succeed; a stage process SIGKILLed mid-stage is
 resumed at once from its checkpoint; an API SIGKILLed mid-stage leaves its stage process
 running to the end, and the restarted API carries on; cancelling ends the job.
 
@@ -19,7 +19,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.testing import free_port, read_executions, service_env, start_fake_api
+from service.execution import process_alive
+from service.testing import free_port, read_executions, service_env, stage_holders, start_fake_api
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 TOKEN = "embedded-token-0123456789"
@@ -27,7 +28,8 @@ HEADERS = {"Authorization": f"Bearer {TOKEN}"}
 
 
 def stage_processes(state: Path) -> dict[int, str]:
-    """pid -> command line of every live ``service.stage_process`` of the state folder ``state``."""
+    """pid -> command line of every live ``service.stage_process`` of the state folder ``state``
+    (the stage server and the stage processes it forked)."""
     out = {}
     for cmd in Path("/proc").glob("[0-9]*/cmdline"):
         try:
@@ -78,7 +80,7 @@ def embedded(tmp_path):
         procs.append(api)
         return api
 
-    yield start, f"http://127.0.0.1:{port}", state
+    yield start, f"http://127.0.0.1:{port}", state, f"sqlite:///{state / 'jobs.sqlite'}"
     for proc in procs:
         proc.stop()
     left = stage_processes(state)
@@ -88,7 +90,7 @@ def embedded(tmp_path):
 
 
 def test_concurrent_jobs_all_succeed_and_a_killed_stage_process_resumes_at_once(embedded):
-    start, base, state = embedded
+    start, base, state, db = embedded
     start("api1")
     assert httpx.get(f"{base}/health", timeout=10).json()["embedded_worker"] == "alive"
     jobs = [httpx.post(f"{base}/jobs", headers=HEADERS, timeout=30,
@@ -98,10 +100,10 @@ def test_concurrent_jobs_all_succeed_and_a_killed_stage_process_resumes_at_once(
                       json={"overrides": ["fake.experts=1", "fake.steps=40", "fake.step_seconds=0.1", "seed=99"]}).json()
     key = next(s["key"] for s in slow["stages"] if s["name"] == "pretrain/expert0")
     wait_checkpoint(state / "work" / "fake-stages" / key[:16] / "checkpoint.json", 3, state / "worker.log")
-    victim = [pid for pid, cmd in stage_processes(state).items() if slow["id"] in cmd and "pretrain/expert0" in cmd]
-    assert len(victim) == 1
+    victim = stage_holders(db, slow["id"])["pretrain/expert0"]
+    assert victim in stage_processes(state)
     killed_at = time.monotonic()
-    os.kill(victim[0], signal.SIGKILL)
+    os.kill(victim, signal.SIGKILL)
     done = [wait_job(base, job["id"]) for job in [*jobs, slow]]
     assert [d["state"] for d in done] == ["succeeded"] * 5, [d["reason"] for d in done]
     stage = next(s for s in done[-1]["stages"] if s["name"] == "pretrain/expert0")
@@ -114,15 +116,15 @@ def test_concurrent_jobs_all_succeed_and_a_killed_stage_process_resumes_at_once(
 
 
 def test_a_killed_api_leaves_its_stage_running_and_the_next_api_carries_on(embedded):
-    start, base, state = embedded
+    start, base, state, db = embedded
     api = start("api1")
     job = httpx.post(f"{base}/jobs", headers=HEADERS, timeout=30,
                      json={"overrides": ["fake.experts=1", "fake.steps=30", "fake.step_seconds=0.1"]}).json()
     key = next(s["key"] for s in job["stages"] if s["name"] == "pretrain/expert0")
     ckpt = state / "work" / "fake-stages" / key[:16] / "checkpoint.json"
     wait_checkpoint(ckpt, 3, state / "worker.log")
-    running = [pid for pid, cmd in stage_processes(state).items() if job["id"] in cmd]
-    assert len(running) == 1
+    running = list(stage_holders(db, job["id"]).values())
+    assert len(running) == 1 and running[0] in stage_processes(state)
     api.kill()  # SIGKILL to the API alone: its stage process is in a session of its own
     # the stage goes on after its API died (a positive signal: its checkpoint advances)
     step = json.loads(ckpt.read_text())["step"]
@@ -137,16 +139,17 @@ def test_a_killed_api_leaves_its_stage_running_and_the_next_api_carries_on(embed
 
 
 def test_cancel_interrupts_the_running_stage(embedded):
-    start, base, state = embedded
+    start, base, state, db = embedded
     start("api1")
     job = httpx.post(f"{base}/jobs", headers=HEADERS, timeout=30,
                      json={"overrides": ["fake.experts=1", "fake.steps=200", "fake.step_seconds=0.1"]}).json()
     key = next(s["key"] for s in job["stages"] if s["name"] == "pretrain/expert0")
     wait_checkpoint(state / "work" / "fake-stages" / key[:16] / "checkpoint.json", 2, state / "worker.log")
+    pid = stage_holders(db, job["id"])["pretrain/expert0"]
     r = httpx.post(f"{base}/jobs/{job['id']}/cancel", headers=HEADERS, timeout=30)
     assert r.status_code == 200 and r.json()["state"] == "cancelled"
     deadline = time.monotonic() + 30
-    while any(job["id"] in cmd for cmd in stage_processes(state).values()):
+    while process_alive(pid):
         assert time.monotonic() < deadline, "the cancelled stage kept running"
         time.sleep(0.1)
     runs = [e for e in read_executions(state / "work") if e["key"] == key]
