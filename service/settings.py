@@ -7,7 +7,7 @@ checks that the list, ``docker-compose.yml`` and this class agree.
 Left unset, everything lands in one local state folder (``MOENERF_STATE_DIR``, default
 ``.moenerf-service`` in the current directory): the SQLite job database, the SQLite MLflow
 store and the stage working folder.  That is the embedded mode: ``uvicorn service.app:app``
-on a laptop with no server, the API running the stage graph itself, one spawned process
+on a laptop with no server, the API running the stage graph itself, one forked process
 per stage (``service.executor``).  The compose stack points the same variables at
 PostgreSQL, Redis and an MLflow server.
 """

@@ -108,7 +108,8 @@ def run(argv: list[str]) -> int:
         store.dispose()
 
 
-def _preload() -> None:
+def preload() -> None:
+    """Import what every stage imports, once (the stage server; a Celery worker before its pool forks)."""
     import matplotlib
 
     matplotlib.use("Agg")  # what the stages' plots use; pyplot must not probe for a display
@@ -135,7 +136,7 @@ def serve() -> list[str] | int:
     os.dup2(2, 1)  # stray prints of the imports (and of stage processes) go to the log
     os.close(devnull)
     _configure_logging("stage-server")
-    _preload()
+    preload()
     if threading.active_count() != 1:  # a Python thread could hold a lock that each fork would copy
         log.error("stage server: an import started a thread (%s); refusing to fork",
                   ", ".join(t.name for t in threading.enumerate()))

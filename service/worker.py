@@ -14,8 +14,11 @@ The stage itself runs in :func:`service.execution.execute_stage`, shared with th
 embedded mode's stage processes.
 
 Fork safety: this module imports neither torch nor pipelines, and opens no database
-connection before the pool forks; a task imports the stage runner when it runs, inside
-the pool process, and each pool process opens its own connections.
+connection before the pool forks; each pool process opens its own connections.  When the
+worker starts (``worker_init``, in its main process, before the pool forks) it imports
+what every stage imports (:func:`service.stage_process.preload`: torch, MLflow, the
+pipelines; no torch op, no connection), so that a fresh pool process -- one per stage,
+``worker_max_tasks_per_child=1`` -- does not pay 6-7 CPU s of imports before it trains.
 """
 
 from __future__ import annotations
@@ -121,6 +124,14 @@ def get_stage_runner() -> StageRunner:
     return _runner_override if _runner_override is not None else load_runner(settings)
 
 
+@signals.worker_init.connect
+def _preload_stage_modules(**_: Any) -> None:
+    from service.stage_process import preload
+
+    preload()
+    log.info("stage modules preloaded before the pool forks")
+
+
 @signals.worker_process_init.connect
 def _pool_child_started(**_: Any) -> None:
     global _in_pool_child, _store
@@ -158,7 +169,7 @@ def _tracking(job_id: str):
 @celery_app.task(name=RUN_STAGE, bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None)
 def run_stage_task(self, job_id: str, name: str, round_: int) -> dict[str, Any]:
     owner = f"{socket.gethostname()}:{os.getpid()}:{self.request.id}"
-    import torch  # inside the pool process, after fork
+    import torch  # preloaded by the main process (worker_init); threads are set in the pool process
 
     torch.set_num_threads(settings.stage_threads)
     result = execute_stage(store(), settings, job_id, name, round_, owner, runner=get_stage_runner(),

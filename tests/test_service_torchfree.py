@@ -1,12 +1,15 @@
-"""The API process never imports torch (nor mlflow); the worker's main process neither.
+"""The API process never imports torch (nor mlflow); importing the worker module neither.
 
 Checked in a fresh interpreter: importing the app, building it, and planning a real job
 (Hydra composition + the stage graph, what POST /jobs does) leave torch out of sys.modules.
-Workers import the stage runner, and with it torch, inside the task (after the pool forks).
+Stage processes get torch from the process they fork from: the embedded mode's stage
+server, or a Celery worker's main process once the worker starts (``worker_init``), never
+at import (``tests/test_service_stage_server.py``, ``tests/test_service_worker.py``).
 """
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -39,3 +42,25 @@ def test_api_and_worker_main_process_stay_torch_free(tmp_path):
     r = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0 and "torch-free" in r.stdout, r.stdout + r.stderr
+
+
+PRELOAD_SCRIPT = r"""
+import sys
+import service.worker
+from celery import signals
+assert "torch" not in sys.modules
+signals.worker_init.send(sender=None)  # what a starting worker sends in its main process
+from service.stage_process import PRELOAD
+missing = [m for m in PRELOAD if m not in sys.modules]
+assert not missing, missing
+import threading
+assert threading.active_count() == 1, threading.enumerate()  # nothing a fork could copy mid-lock
+print("preloaded")
+"""
+
+
+@pytest.mark.slow  # imports torch, MLflow and the pipelines: ~8 s
+def test_a_starting_worker_preloads_the_stage_modules_before_its_pool_forks(tmp_path):
+    r = subprocess.run([sys.executable, "-c", PRELOAD_SCRIPT], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300, env={**os.environ, "MOENERF_STATE_DIR": str(tmp_path)})
+    assert r.returncode == 0 and "preloaded" in r.stdout, r.stdout + r.stderr
