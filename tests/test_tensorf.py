@@ -249,3 +249,35 @@ def test_fitting_a_smooth_field_drives_the_loss_down():
     with torch.no_grad():
         last = float(loss_fn())
     assert math.isfinite(last) and last < 0.1 * first
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fused_vm_features_match_products_sum_and_projection(dtype):
+    # vm_features (one autograd function, in-place backward, shared sorts) against the plain
+    # composition vm_products -> sum / matmul, outputs and every table gradient; points in, on the
+    # faces of and outside the box.  float64 at 1e-10 (summation order only), float32 at its defaults.
+    from moenerf.fields.tensorf import vm_features, vm_products
+
+    torch.manual_seed(3)
+    tol = dict(rtol=1e-10, atol=1e-10) if dtype == torch.float64 else {}
+    dv, av = VMEncoding([5, 7, 4], 3).to(dtype), VMEncoding([5, 7, 4], 4).to(dtype)
+    basis = torch.randn(6, 12, dtype=dtype, requires_grad=True)
+    xn = torch.rand(300, 3, dtype=dtype) * 2.2 - 1.1
+    xn[:10, 0] = 1.0
+    c = dv.corners(xn)
+    params = [dv.planes, dv.lines, av.planes, av.lines, basis]
+    dens, feat = vm_features(c, (dv.planes, dv.lines), (av.planes, av.lines, basis))
+    pd, pa = vm_products(c, dv.planes, dv.lines, av.planes, av.lines)
+    dens_ref, feat_ref = pd.sum(dim=1), pa @ basis.t()
+    torch.testing.assert_close(dens, dens_ref, **tol)
+    torch.testing.assert_close(feat, feat_ref, **tol)
+    gd, gf = torch.randn_like(dens), torch.randn_like(feat)
+    fused = torch.autograd.grad((dens * gd).sum() + (feat * gf).sum(), params)
+    plain = torch.autograd.grad((dens_ref * gd).sum() + (feat_ref * gf).sum(), params, retain_graph=True)
+    for a, b in zip(fused, plain):
+        torch.testing.assert_close(a, b, **tol)
+    alone, none = vm_features(c, (dv.planes, dv.lines))
+    assert none.shape == (300, 0)
+    torch.testing.assert_close(alone, dens_ref, **tol)
+    for a, b in zip(torch.autograd.grad((alone * gd).sum(), params[:2]), torch.autograd.grad((dens_ref * gd).sum(), params[:2])):
+        torch.testing.assert_close(a, b, **tol)

@@ -148,8 +148,7 @@ class DenseGridField(Field):
         xn = self.normalize(x)
         sigma = self._sigma(xn)
         feat = self.feature_grid(xn)
-        h = torch.cat([feat, positional_encoding(d.to(feat.dtype), self.view_freqs)], dim=-1)
-        rgb = torch.sigmoid(self.rgbnet(h))
+        rgb = torch.sigmoid(self.rgbnet(feat, positional_encoding(d.to(feat.dtype), self.view_freqs)))
         return rgb, sigma
 
     # ---- accounting ------------------------------------------------------------------------------

@@ -5,15 +5,63 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 
 def positional_encoding(x: Tensor, num_freqs: int) -> Tensor:
-    """[x, sin(2^l x), cos(2^l x)] for l < num_freqs (NeRF/DVGO view encoding): [P, D*(1+2L)]."""
+    """[x, sin(2^l x), cos(2^l x)] for l < num_freqs (NeRF/DVGO view encoding): [P, D*(1+2L)].
+
+    Within each block the frequencies run fastest (x_0 at 2^0, 2^1, ..., then x_1, ...).  The
+    blocks are written straight into one output; for an input of two dimensions that needs a
+    gradient, the backward pass (:class:`_PositionalEncoding`) reads the sines and cosines back
+    from the output instead of evaluating them again."""
     if num_freqs == 0:
         return x
+    if x.dim() == 2 and torch.is_grad_enabled() and x.requires_grad:
+        return _PositionalEncoding.apply(x, num_freqs)
+    if x.dim() != 2:
+        freqs = 2.0 ** torch.arange(num_freqs, dtype=x.dtype, device=x.device)
+        scaled = (x[..., None] * freqs).flatten(-2)
+        return torch.cat([x, torch.sin(scaled), torch.cos(scaled)], dim=-1)
+    return _positional_encoding_2d(x, num_freqs)
+
+
+def _positional_encoding_2d(x: Tensor, num_freqs: int) -> Tensor:
+    p, dim = x.shape
+    span = dim * num_freqs
+    out = x.new_empty(p, dim * (1 + 2 * num_freqs))
+    out[:, :dim] = x
+    sin, cos = out[:, dim : dim + span], out[:, dim + span :]
     freqs = 2.0 ** torch.arange(num_freqs, dtype=x.dtype, device=x.device)
-    scaled = (x[..., None] * freqs).flatten(-2)
-    return torch.cat([x, torch.sin(scaled), torch.cos(scaled)], dim=-1)
+    torch.mul(x[:, :, None], freqs, out=sin.view(p, dim, num_freqs))  # the scaled inputs, for now
+    torch.cos(sin, out=cos)
+    sin.sin_()
+    return out
+
+
+class _PositionalEncoding(torch.autograd.Function):
+    """d/dx sin(f x) = f cos(f x) and d/dx cos(f x) = -f sin(f x), both read from the saved output."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, num_freqs: int) -> Tensor:
+        out = _positional_encoding_2d(x, num_freqs)
+        ctx.num_freqs = num_freqs
+        ctx.save_for_backward(out)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g: Tensor):
+        (out,) = ctx.saved_tensors
+        nf = ctx.num_freqs
+        p, dim = out.shape[0], out.shape[1] // (1 + 2 * nf)
+        span = dim * nf
+        sin, cos = out[:, dim : dim + span], out[:, dim + span :]
+        t = g[:, dim : dim + span] * cos
+        t.addcmul_(g[:, dim + span :], sin, value=-1.0)
+        freqs = 2.0 ** torch.arange(nf, dtype=g.dtype, device=g.device)
+        grad = (t.view(p, dim, nf) * freqs).sum(-1)
+        return grad.add_(g[:, :dim]), None
 
 
 def positional_encoding_dim(dim: int, num_freqs: int) -> int:
@@ -149,7 +197,16 @@ class DenseGrid(nn.Module):
 
 
 class MLP(nn.Sequential):
-    """Linear-ReLU stack; ``widths`` = [in, hidden..., out]; no activation after the last layer."""
+    """Linear-ReLU stack; ``widths`` = [in, hidden..., out]; no activation after the last layer.
+
+    ``mlp(x, *extra)`` reads the input as the columns of x followed by those of each ``extra``
+    block, without concatenating them (the first layer is one matmul per block); the extra
+    blocks get no gradient (a view encoding).  Under autograd the stack runs as one function
+    (:class:`_MLPFunction`) whose backward pass masks the ReLU gradients in place and writes
+    each layer's input gradient over an activation it no longer needs: on the CPU a fresh large
+    tensor costs about as much in page faults as the matmul that fills it.  Same parameters and
+    state dict as the plain ``nn.Sequential`` of ``nn.Linear`` / ``nn.ReLU``, same arithmetic.
+    """
 
     def __init__(self, widths: list[int]) -> None:
         layers: list[nn.Module] = []
@@ -159,6 +216,79 @@ class MLP(nn.Sequential):
                 layers.append(nn.ReLU(inplace=True))
         super().__init__(*layers)
         self.widths = list(widths)
+
+    def forward(self, x: Tensor, *extra: Tensor) -> Tensor:
+        linears = [m for m in self if isinstance(m, nn.Linear)]
+        if len(linears) != len(self.widths) - 1:  # edited by hand: run it as a plain stack
+            return super().forward(torch.cat([x, *extra], dim=-1) if extra else x)
+        if any(e.requires_grad for e in extra):
+            raise ValueError("MLP: the extra input blocks get no gradient; concatenate them to x")
+        params = [t for m in linears for t in (m.weight, m.bias)]
+        if torch.is_grad_enabled() and (x.requires_grad or any(t.requires_grad for t in params)):
+            return _MLPFunction.apply(x, len(extra), *extra, *params)
+        with torch.no_grad():
+            return _mlp_forward(x, extra, params[0::2], params[1::2])[0]
+
+
+def _mlp_forward(x: Tensor, extra, weights, biases) -> tuple[Tensor, list[Tensor]]:
+    """The stack's output and its hidden activations; the first layer reads [x, *extra] blockwise."""
+    w0, col = weights[0], x.shape[1]
+    h = torch.addmm(biases[0], x, w0[:, :col].t())
+    for e in extra:
+        torch.addmm(h, e, w0[:, col : col + e.shape[1]].t(), out=h)  # (addmm_ escapes FlopCounterMode)
+        col += e.shape[1]
+    acts = []
+    for w, b in zip(weights[1:], biases[1:]):
+        acts.append(h.relu_())
+        h = torch.addmm(b, h, w.t())
+    return h, acts
+
+
+class _MLPFunction(torch.autograd.Function):
+    """Linear(-ReLU)* stack on [x, *extra]; args: x, len(extra), *extra, w0, b0, w1, b1, ...
+
+    Backward: per layer the weight gradient g^T a and bias gradient, then the input gradient
+    g W, masked by the ReLU that produced the input (``threshold_backward`` in place).  The
+    input gradient of layer i is written over the activation layer i produced (used by then)
+    when the shapes agree, so a stack of equal hidden widths allocates one hidden-sized tensor
+    in all.  The saved activations are overwritten, so a second backward through the same
+    graph fails loudly (autograd's version check) rather than reading them."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, num_extra: int, *rest: Tensor) -> Tensor:
+        extra, params = rest[:num_extra], rest[num_extra:]
+        weights, biases = params[0::2], params[1::2]
+        h, acts = _mlp_forward(x, extra, weights, biases)
+        ctx.num_extra, ctx.num_layers = num_extra, len(weights)
+        ctx.save_for_backward(x, *extra, *acts, *weights)
+        return h
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g: Tensor):
+        n, ne = ctx.num_layers, ctx.num_extra
+        saved = ctx.saved_tensors
+        x, extra, acts, weights = saved[0], saved[1 : 1 + ne], list(saved[1 + ne : ne + n]), saved[ne + n :]
+        needs = ctx.needs_input_grad[2 + ne :]
+        grads: list[Tensor | None] = [None] * (2 * n)
+        g = g.contiguous()
+        for i in reversed(range(1, n)):
+            a, w = acts[i - 1], weights[i]
+            if needs[2 * i]:
+                grads[2 * i] = g.t().mm(a)
+            if needs[2 * i + 1]:
+                grads[2 * i + 1] = g.sum(0)
+            spare = acts[i] if i < n - 1 and acts[i].shape == a.shape else None  # used already
+            g = torch.mm(g, w) if spare is None else torch.mm(g, w, out=spare)
+            torch.ops.aten.threshold_backward.grad_input(g, a, 0, grad_input=g)
+        w0, col = weights[0], x.shape[1]
+        if needs[0]:
+            blocks = [g.t().mm(x)] + [g.t().mm(e) for e in extra]
+            grads[0] = torch.cat(blocks, dim=1) if extra else blocks[0]
+        if needs[1]:
+            grads[1] = g.sum(0)
+        grad_x = g.mm(w0[:, :col]) if ctx.needs_input_grad[0] else None
+        return (grad_x, None, *([None] * ne), *grads)
 
 
 # ---- spherical harmonics (Instant-NGP's view encoding) -------------------------------------------
@@ -221,38 +351,13 @@ class _WeightedRowGather(torch.autograd.Function):
     @staticmethod
     def forward(ctx, idx: Tensor, w: Tensor, *tables: Tensor):
         ctx.save_for_backward(idx, w, *tables)
-        return tuple(F.embedding_bag(idx, t, mode="sum", per_sample_weights=w) for t in tables)
+        return tuple(bag_sum(idx, w, t) for t in tables)
 
     @staticmethod
     def backward(ctx, *grads: Tensor):
         idx, w, *tables = ctx.saved_tensors
-        flat_idx = idx.reshape(-1)
-        order = None
-        table_grads: list[Tensor | None] = []
-        for i, (t, g) in enumerate(zip(tables, grads)):
-            if g is None or not ctx.needs_input_grad[2 + i]:
-                table_grads.append(None)
-                continue
-            g = g.contiguous()
-            rows, channels = t.shape
-            if channels <= 4:
-                # narrow tables (hash levels): one weighted histogram per channel
-                out = g.new_empty(rows, channels)
-                for c in range(channels):
-                    out[:, c] = torch.bincount(flat_idx, weights=(g[:, c : c + 1] * w).reshape(-1), minlength=rows)
-                table_grads.append(out)
-            else:
-                # wide tables (VM planes): sort the indices once, then one fused weighted sum per row
-                if order is None:
-                    sorted_idx, order = torch.sort(flat_idx, stable=True)  # stable: reproducible sums
-                    counts = torch.bincount(sorted_idx, minlength=rows)
-                    offsets = torch.zeros(rows, dtype=torch.long, device=idx.device)
-                    torch.cumsum(counts[:-1], 0, out=offsets[1:])
-                    source_rows = torch.div(order, idx.shape[1], rounding_mode="floor")
-                    source_w = w.reshape(-1)[order]
-                table_grads.append(
-                    F.embedding_bag(source_rows, g, offsets, mode="sum", per_sample_weights=source_w.to(g.dtype))
-                )
+        wanted = [g if ctx.needs_input_grad[2 + i] else None for i, g in enumerate(grads)]
+        table_grads = row_gather_backward(idx, w, wanted, [t.shape[0] for t in tables])
         grad_w = None
         if ctx.needs_input_grad[1]:
             grad_w = torch.zeros_like(w)
@@ -260,6 +365,50 @@ class _WeightedRowGather(torch.autograd.Function):
                 if g is not None:
                     grad_w = grad_w + (F.embedding(idx, t) * g[:, None, :]).sum(-1)
         return (None, grad_w, *table_grads)
+
+
+def bag_sum(idx: Tensor, w: Tensor, table: Tensor) -> Tensor:
+    """[Q, C]: row q = sum_k w[q, k] * table[idx[q, k]], one ``embedding_bag`` call, no autograd.
+
+    The table is passed detached: ``embedding_bag`` takes its training kernel whenever the
+    weight requires a gradient, even under ``no_grad``, and that kernel also builds the
+    bookkeeping of its own backward pass (several times slower here, which never uses it)."""
+    return F.embedding_bag(idx, table.detach(), mode="sum", per_sample_weights=w.detach())
+
+
+def row_gather_backward(idx: Tensor, w: Tensor, grads: list[Tensor | None], rows: list[int]) -> list[Tensor | None]:
+    """The table gradients of :func:`weighted_row_gather`: for each [Q, C] output gradient g (or
+    None), the [rows, C] table gradient W^T g, where W [Q, rows] holds w[q, k] at idx[q, k].
+
+    Narrow tables (C <= 4, hash levels) take one weighted ``bincount`` per channel; wide ones
+    (VM planes) a stable sort of the indices, done once and shared by every wide table, then one
+    ``embedding_bag`` of the gradient rows per table (a sorted segment sum)."""
+    flat_idx = idx.reshape(-1)
+    order = None
+    out: list[Tensor | None] = []
+    for g, n in zip(grads, rows):
+        if g is None:
+            out.append(None)
+            continue
+        g = g.contiguous()
+        channels = g.shape[1]
+        if channels <= 4:
+            # narrow tables (hash levels): one weighted histogram per channel
+            t = g.new_empty(n, channels)
+            for c in range(channels):
+                t[:, c] = torch.bincount(flat_idx, weights=(g[:, c : c + 1] * w).reshape(-1), minlength=n)
+            out.append(t)
+            continue
+        # wide tables (VM planes): sort the indices once, then one fused weighted sum per row
+        if order is None:
+            sorted_idx, order = torch.sort(flat_idx, stable=True)  # stable: reproducible sums
+            counts = torch.bincount(sorted_idx, minlength=max(rows))
+            offsets = torch.zeros(counts.shape[0], dtype=torch.long, device=idx.device)
+            torch.cumsum(counts[:-1], 0, out=offsets[1:])
+            source_rows = torch.div(order, idx.shape[1], rounding_mode="floor")
+            source_w = w.reshape(-1)[order]
+        out.append(F.embedding_bag(source_rows, g, offsets[:n], mode="sum", per_sample_weights=source_w.to(g.dtype)))
+    return out
 
 
 def weighted_row_gather(idx: Tensor, w: Tensor, *tables: Tensor) -> tuple[Tensor, ...]:

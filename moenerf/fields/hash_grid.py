@@ -313,7 +313,7 @@ class HashGridField(Field):
         cost.record(self.cost_name + ".forward", x.shape[0], self.flops_per_point()["forward"])
         sigma, h = self._density_and_geo(x)
         sh = spherical_harmonics(d.to(h.dtype), self.sh_degree)
-        rgb = torch.sigmoid(self.color_net(torch.cat([h, sh], dim=-1)))
+        rgb = torch.sigmoid(self.color_net(h, sh))
         return rgb, sigma
 
     # ---- accounting ----------------------------------------------------------------------------

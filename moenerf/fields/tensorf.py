@@ -34,9 +34,13 @@ i.e. as ``num_voxels ** (2/3)``, so the voxel budget grows by about
 
 Speed on the CPU: the plane/line lookups are not ``grid_sample`` calls but one
 fused gather-and-weigh (``embedding_bag``) per factor table over all three
-planes at once, on channels-last tables, with the corner indices and weights
-computed once and shared by density and appearance (see
-:func:`moenerf.fields.encoding.weighted_row_gather`).
+planes at once, on channels-last tables, with the corner indices (int32) and
+weights computed once and shared by density and appearance, laid out point-major
+so the products are the [P, 3C] the basis reads.  Gathers, products, the density
+sum and the basis projection are one autograd function (:func:`vm_features`)
+whose backward pass reuses the saved factors' memory for their gradients (a
+fresh large tensor costs about as much in page faults as the arithmetic that
+fills it) and shares one sort of the stencil rows between the two tables.
 """
 
 from __future__ import annotations
@@ -47,12 +51,13 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from moenerf import cost
 from moenerf.fields import register
 from moenerf.fields.base import Field
 from moenerf.fields.dense_grid import grid_shape_for_budget
-from moenerf.fields.encoding import MLP, positional_encoding, positional_encoding_dim, weighted_row_gather
+from moenerf.fields.encoding import MLP, positional_encoding, positional_encoding_dim, bag_sum, row_gather_backward, weighted_row_gather
 
 # Plane i spans axes PLANE_AXES[i] = (width axis, height axis); its line runs along LINE_AXES[i].
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
@@ -64,8 +69,10 @@ _INSIDE_EPS = 1e-6
 class VMCorners:
     """Shared interpolation stencils for every VM table of one resolution.
 
-    plane_idx / plane_w: [3P, 4] rows into the flattened planes (plane-major: rows
-    [iP, (i+1)P) are plane i); line_idx / line_w: [3P, 2]; inside: [P] bool.
+    plane_idx / plane_w: [3P, 4] rows into the flattened planes, point-major (row 3p + i is
+    point p's stencil in plane i, so the gathered [3P, C] is the [P, 3C] concatenation the basis
+    reads, with no copy); line_idx / line_w: [3P, 2]; inside: [P] bool.  Indices are int32 while
+    the tables have < 2^31 rows (sorting them for the backward pass is about twice as fast).
     """
 
     __slots__ = ("plane_idx", "plane_w", "line_idx", "line_w", "inside", "num_points")
@@ -122,13 +129,12 @@ class VMEncoding(nn.Module):
         return vm_corners(xn, self.resolution, self.planes.dtype)
 
     def lookup(self, c: VMCorners) -> Tensor:
-        """The per-pair products, [3, P, C] (pair i = plane i x line i)."""
+        """The per-pair products, [P, 3C] (pair i = plane i x line i: columns [iC, (i+1)C))."""
         return vm_products(c, self.planes, self.lines)
 
     def forward(self, xn: Tensor) -> Tensor:
         """xn: [P, 3] in [-1, 1] -> [P, 3C]: pair 0's C channels, then pair 1's, then pair 2's."""
-        prod = self.lookup(self.corners(xn))
-        return prod.permute(1, 0, 2).reshape(xn.shape[0], self.out_dim)
+        return self.lookup(self.corners(xn))
 
     def flops_per_point(self) -> int:
         """Three bilinear plane lookups, three linear line lookups and the 3C products."""
@@ -186,62 +192,143 @@ def _check_resolution(resolution) -> list[int]:
 
 
 def vm_corners(xn: Tensor, resolution: list[int], dtype: torch.dtype = torch.float32) -> VMCorners:
-    """Stencils of the three planes and lines for points xn [P, 3] (see :class:`VMCorners`)."""
+    """Stencils of the three planes and lines for points xn [P, 3] (see :class:`VMCorners`).
+
+    The arithmetic runs on [P] vectors, axis by axis, and each stencil column is written in
+    place into the point-major [P, 3, K] result (as :func:`~moenerf.fields.encoding.trilinear_corners`
+    does): elementwise ops over a trailing axis of size 2 or 4 do not vectorise on the CPU.
+    Weights are differentiable in xn when it requires a gradient."""
     p_count = xn.shape[0]
     device = xn.device
     xn = xn.to(dtype)
-    inside = (xn.abs() <= 1.0 + _INSIDE_EPS).all(dim=-1)
-    res = torch.tensor(resolution, dtype=dtype, device=device)[:, None]
-    # axis-major [3, P] from here on: every later selection is a cheap row pick
-    pos = (xn.clamp(-1.0, 1.0).t().contiguous() + 1.0) * (0.5 * (res - 1.0))  # vertex units
-    base = torch.minimum(pos.floor(), res - 2.0)  # the last vertex interpolates from its left cell
-    frac = pos - base
-    base = base.to(torch.long)
+    inside = (xn.abs() <= 1.0 + _INSIDE_EPS).all(dim=-1).to(dtype)
+    plane_sizes, line_sizes = VMEncoding._plane_sizes(resolution), VMEncoding._line_sizes(resolution)
+    itype = torch.int32 if sum(plane_sizes) < 2**31 else torch.int64
+    xc = xn.clamp(-1.0, 1.0).t()
+    base, frac = [], []
+    for axis, n in enumerate(resolution):
+        pos = (xc[axis] + 1.0) * (0.5 * (n - 1))  # vertex units
+        lo = pos.floor().clamp_(max=n - 2)  # the last vertex interpolates from its left cell
+        frac.append(pos - lo)
+        base.append(lo.to(itype))
+    plane_idx = torch.empty(p_count, 3, 4, dtype=itype, device=device)
+    line_idx = torch.empty(p_count, 3, 2, dtype=itype, device=device)
+    plane_w, line_w = [], []
+    plane_off = line_off = 0
+    for i, ((a, b), v) in enumerate(zip(PLANE_AXES, LINE_AXES)):
+        width = resolution[a]
+        origin = torch.addcmul(base[a] + plane_off, base[b], torch.tensor(width, dtype=itype, device=device))
+        for k, step in enumerate((0, 1, width, width + 1)):  # corners (b, a): 00, 01, 10, 11
+            torch.add(origin, step, out=plane_idx[:, i, k])
+        il = base[v] + line_off
+        torch.add(il, 0, out=line_idx[:, i, 0])
+        torch.add(il, 1, out=line_idx[:, i, 1])
+        fa, fb = frac[a], frac[b] * inside  # zero weights outside the box
+        gb = inside - fb
+        plane_w.append((gb * (1.0 - fa), gb * fa, fb * (1.0 - fa), fb * fa))
+        line_w.append((1.0 - frac[v], frac[v]))
+        plane_off += plane_sizes[i]
+        line_off += line_sizes[i]
+    plane_w = _stack_columns(plane_w, 4)
+    line_w = _stack_columns(line_w, 2)
+    return VMCorners(plane_idx.view(3 * p_count, 4), plane_w, line_idx.view(3 * p_count, 2), line_w, inside > 0, p_count)
 
-    sel = _axis_selectors(device)
-    plane_sizes = VMEncoding._plane_sizes(resolution)
-    width = torch.tensor([resolution[a] for a, _ in PLANE_AXES], device=device)[:, None]  # [3, 1]
-    offset = torch.tensor([0, plane_sizes[0], plane_sizes[0] + plane_sizes[1]], device=device)[:, None]
-    origin = base.index_select(0, sel["b"]) * width + base.index_select(0, sel["a"]) + offset  # [3, P]
-    step = torch.cat([torch.zeros_like(width), torch.ones_like(width), width, width + 1], dim=-1)[:, None, :]
-    plane_idx = (origin[..., None] + step).reshape(3 * p_count, 4)
-    fa = frac.index_select(0, sel["a"])[..., None]
-    fb = (frac.index_select(0, sel["b"]) * inside.to(dtype))[..., None]  # zero weights outside the box
-    gb = inside.to(dtype)[:, None] - fb
-    wa = torch.cat([1.0 - fa, fa], dim=-1)  # [3, P, 2]
-    plane_w = torch.cat([gb * wa, fb * wa], dim=-1).reshape(3 * p_count, 4)  # corners (b,a): 00, 01, 10, 11
 
-    line_sizes = VMEncoding._line_sizes(resolution)
-    line_off = torch.tensor([0, line_sizes[0], line_sizes[0] + line_sizes[1]], device=device)[:, None]
-    il = base.index_select(0, sel["l"]) + line_off  # [3, P]
-    line_idx = torch.stack([il, il + 1], dim=-1).reshape(3 * p_count, 2)
-    fl = frac.index_select(0, sel["l"])[..., None]
-    line_w = torch.cat([1.0 - fl, fl], dim=-1).reshape(3 * p_count, 2)
-    return VMCorners(plane_idx, plane_w, line_idx, line_w, inside, p_count)
-
-
-_SELECTORS: dict[torch.device, dict[str, Tensor]] = {}
-
-
-def _axis_selectors(device: torch.device) -> dict[str, Tensor]:
-    if device not in _SELECTORS:
-        _SELECTORS[device] = {
-            "a": torch.tensor([a for a, _ in PLANE_AXES], device=device),
-            "b": torch.tensor([b for _, b in PLANE_AXES], device=device),
-            "l": torch.tensor(LINE_AXES, device=device),
-        }
-    return _SELECTORS[device]
+def _stack_columns(columns: list[tuple[Tensor, ...]], k: int) -> Tensor:
+    """[3P, k] from three tuples of k [P] vectors (pair i's column j is columns[i][j]), point-major."""
+    first = columns[0][0]
+    if torch.is_grad_enabled() and first.requires_grad:
+        return torch.stack([torch.stack(c, dim=-1) for c in columns], dim=1).view(-1, k)
+    out = torch.empty(first.shape[0], 3, k, dtype=first.dtype, device=first.device)
+    for i, cols in enumerate(columns):
+        for j, col in enumerate(cols):
+            out[:, i, j] = col
+    return out.view(-1, k)
 
 
 def vm_products(c: VMCorners, *tables: Tensor) -> Tensor | tuple[Tensor, ...]:
-    """plane x line products [3, P, C] for (planes, lines) table pairs given flat:
+    """plane x line products [P, 3C] for (planes, lines) table pairs given flat:
     ``vm_products(c, planes, lines)`` or ``vm_products(c, planes_a, lines_a, planes_b, lines_b)``
-    (the latter gathers both in one pass over the shared stencils and returns a tuple)."""
+    (the latter gathers both in one pass over the shared stencils and returns a tuple).
+    The plain autograd composition; :func:`vm_features` is the fused form the field uses."""
     planes, lines = tables[0::2], tables[1::2]
     pf = weighted_row_gather(c.plane_idx, c.plane_w, *planes)
     lf = weighted_row_gather(c.line_idx, c.line_w, *lines)
-    out = tuple((p * l).view(3, c.num_points, p.shape[1]) for p, l in zip(pf, lf))
+    out = tuple((p * l).view(c.num_points, 3 * p.shape[1]) for p, l in zip(pf, lf))
     return out[0] if len(out) == 1 else out
+
+
+def vm_features(c: VMCorners, density: tuple[Tensor, Tensor], app: tuple[Tensor, Tensor, Tensor] | None = None):
+    """TensoRF's two reads of shared stencils: the density feature [P] (the sum of every
+    product of the density factors) and, given ``app = (planes, lines, basis)``, the appearance
+    features [P, D] = products @ basis^T.  The same values as :func:`vm_products` followed by a
+    sum and a matmul; one autograd function (:class:`_VMFeatures`) when only the tables need
+    gradients, the plain composition when the stencil weights do (gradients in positions)."""
+    if c.num_points == 0 or c.plane_w.requires_grad or c.line_w.requires_grad:
+        if app is None:
+            return vm_products(c, *density).sum(dim=1), None
+        dens, prod = vm_products(c, *density, *app[:2])
+        return dens.sum(dim=1), prod @ app[2].t()
+    tables = (*density, *(app if app is not None else (None, None, None)))
+    return _VMFeatures.apply(c.plane_idx, c.plane_w, c.line_idx, c.line_w, *tables)
+
+
+class _VMFeatures(torch.autograd.Function):
+    """Forward: the four gathers (``embedding_bag``), the density products summed per point, the
+    appearance products and their projection.  Backward without a fresh [P, 3C] tensor: the
+    gradient of each gathered factor is written over its partner (d/dp (p l) = l), the
+    projection's input gradient over the saved products, and the table gradients are sorted
+    segment sums sharing one sort of the plane rows and one of the line rows
+    (:func:`~moenerf.fields.encoding.row_gather_backward`).  The saved factors are overwritten,
+    so a second backward through one graph fails autograd's version check."""
+
+    @staticmethod
+    def forward(ctx, plane_idx, plane_w, line_idx, line_w, planes_d, lines_d, planes_a, lines_a, basis):
+        p_count = plane_idx.shape[0] // 3
+        ctx.plane_rows = [t.shape[0] for t in (planes_d, planes_a) if t is not None]
+        ctx.line_rows = [t.shape[0] for t in (lines_d, lines_a) if t is not None]
+        pf_d = bag_sum(plane_idx, plane_w, planes_d).view(p_count, -1)
+        lf_d = bag_sum(line_idx, line_w, lines_d).view(p_count, -1)
+        dens = (pf_d * lf_d).sum(dim=1)
+        if planes_a is None:
+            ctx.save_for_backward(plane_idx, plane_w, line_idx, line_w, pf_d, lf_d)
+            feat = plane_w.new_zeros(p_count, 0)
+            ctx.mark_non_differentiable(feat)
+            return dens, feat
+        pf_a = bag_sum(plane_idx, plane_w, planes_a).view(p_count, -1)
+        lf_a = bag_sum(line_idx, line_w, lines_a).view(p_count, -1)
+        prod = pf_a * lf_a
+        feat = prod.mm(basis.t())
+        ctx.save_for_backward(plane_idx, plane_w, line_idx, line_w, pf_d, lf_d, pf_a, lf_a, prod, basis)
+        return dens, feat
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_dens, g_feat):
+        plane_idx, plane_w, line_idx, line_w, pf_d, lf_d, *app = ctx.saved_tensors
+        needs = ctx.needs_input_grad
+        plane_grads, line_grads = [None] * len(ctx.plane_rows), [None] * len(ctx.line_rows)
+        if g_dens is not None and (needs[4] or needs[5]):
+            gd = g_dens[:, None]
+            plane_grads[0], line_grads[0] = lf_d.mul_(gd), pf_d.mul_(gd)  # d/dp = g l, d/dl = g p
+        grad_basis = None
+        if app and g_feat is not None:
+            pf_a, lf_a, prod, basis = app
+            if needs[8]:
+                grad_basis = g_feat.t().mm(prod)
+            if needs[6] or needs[7]:
+                g_prod = torch.mm(g_feat, basis, out=prod)
+                plane_grads[1], line_grads[1] = lf_a.mul_(g_prod), pf_a.mul_(g_prod)
+        out_planes = row_gather_backward(plane_idx, plane_w, [_flat(g) for g in plane_grads], ctx.plane_rows)
+        out_lines = row_gather_backward(line_idx, line_w, [_flat(g) for g in line_grads], ctx.line_rows)
+        out_planes += [None] * (2 - len(out_planes))
+        out_lines += [None] * (2 - len(out_lines))
+        return (None, None, None, None, out_planes[0], out_lines[0], out_planes[1], out_lines[1], grad_basis)
+
+
+def _flat(g: Tensor | None) -> Tensor | None:
+    """A [P, 3C] gradient as the [3P, C] rows of the gathered stencils."""
+    return None if g is None else g.view(-1, g.shape[1] // 3)
 
 
 def voxel_schedule(num_voxels_init: int, num_voxels: int, num_stages: int) -> list[int]:
@@ -341,20 +428,18 @@ class TensoRFField(Field):
     def density(self, x: Tensor) -> Tensor:
         cost.record(self.cost_name + ".density", x.shape[0], self.flops_per_point()["density"])
         c = self.density_vm.corners(self.normalize(x))
-        feature = self.density_vm.lookup(c).sum(dim=(0, 2))
+        feature, _ = vm_features(c, (self.density_vm.planes, self.density_vm.lines))
         return self._sigma(feature, c.inside)
 
     def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
         cost.record(self.cost_name + ".forward", x.shape[0], self.flops_per_point()["forward"])
         c = self.density_vm.corners(self.normalize(x))
-        dens, app = vm_products(c, self.density_vm.planes, self.density_vm.lines, self.app_vm.planes, self.app_vm.lines)
-        sigma = self._sigma(dens.sum(dim=(0, 2)), c.inside)
-        # basis(concat_i app_i) == sum_i app_i @ B_i^T: a batched matmul, no [P, 3C] copy
-        b = self.basis.weight.view(self.basis.out_features, 3, -1).permute(1, 2, 0)  # [3, C, app_dim]
-        feat = torch.bmm(app, b).sum(0)
+        dens, feat = vm_features(
+            c, (self.density_vm.planes, self.density_vm.lines), (self.app_vm.planes, self.app_vm.lines, self.basis.weight)
+        )
+        sigma = self._sigma(dens, c.inside)
         d = d.to(feat.dtype)
-        h = torch.cat([positional_encoding(feat, self.feature_freqs), positional_encoding(d, self.view_freqs)], dim=-1)
-        rgb = torch.sigmoid(self.rgbnet(h))
+        rgb = torch.sigmoid(self.rgbnet(positional_encoding(feat, self.feature_freqs), positional_encoding(d, self.view_freqs)))
         return rgb, sigma
 
     # ---- accounting ----------------------------------------------------------------------------

@@ -1,0 +1,85 @@
+"""The fused autograd paths of the shared layers against the plain compositions they replace:
+``MLP`` (one function for the Linear-ReLU stack, extra input blocks without a concatenation)
+and ``positional_encoding`` (sines and cosines read back in the backward pass).
+
+Outputs and gradients are compared with ``assert_close``: in float64 at 1e-10 (the two paths sum
+the same products in other orders: rounding at 1e-16 per term), in float32 at its default
+tolerances (rtol 1.3e-6, atol 1e-5), never bit for bit."""
+
+import pytest
+import torch
+from torch import nn
+
+from moenerf.fields.encoding import MLP, positional_encoding
+
+F64 = dict(rtol=1e-10, atol=1e-10)
+
+
+def plain_mlp(m: MLP, x: torch.Tensor) -> torch.Tensor:
+    return nn.Sequential.forward(m, x)  # the Linear / ReLU modules one by one, under autograd
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("widths,extra", [([20, 32, 32, 3], [3]), ([16, 64, 16], []), ([12, 8, 8, 8, 3], [2, 4]), ([7, 5], [1])])
+def test_mlp_matches_the_plain_stack_outputs_and_gradients(dtype, widths, extra):
+    torch.manual_seed(0)
+    m = MLP(widths).to(dtype)
+    tol = F64 if dtype == torch.float64 else {}
+    x = torch.randn(70, widths[0] - sum(extra), dtype=dtype, requires_grad=True)
+    blocks = [torch.randn(70, e, dtype=dtype) for e in extra]
+    out = m(x, *blocks)
+    ref = plain_mlp(m, torch.cat([x, *blocks], dim=1))
+    torch.testing.assert_close(out, ref, **tol)
+    g = torch.randn_like(out)
+    params = [x, *m.parameters()]
+    for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)):
+        torch.testing.assert_close(a, b, **tol)
+    with torch.no_grad():
+        torch.testing.assert_close(m(x, *blocks), ref, **tol)
+
+
+def test_mlp_gradients_in_parameters_only_and_input_only():
+    torch.manual_seed(1)
+    m = MLP([6, 9, 9, 2]).double()
+    x = torch.randn(11, 6, dtype=torch.float64)
+    (gw,) = torch.autograd.grad(m(x).sum(), [m[0].weight])
+    (gw_ref,) = torch.autograd.grad(plain_mlp(m, x).sum(), [m[0].weight])
+    torch.testing.assert_close(gw, gw_ref, **F64)
+    m.requires_grad_(False)  # frozen layers, a gradient for the input alone
+    xg = x.clone().requires_grad_()
+    torch.testing.assert_close(torch.autograd.grad(m(xg).sum(), xg)[0], torch.autograd.grad(plain_mlp(m, xg).sum(), xg)[0], **F64)
+
+
+def test_mlp_refuses_extra_blocks_that_need_a_gradient():
+    m = MLP([4, 3, 2])
+    with pytest.raises(ValueError, match="no gradient"):
+        m(torch.randn(2, 2), torch.randn(2, 2, requires_grad=True))
+
+
+def test_mlp_second_backward_through_one_graph_fails_loudly():
+    # the backward pass overwrites saved activations: a second one must not read them silently
+    m = MLP([4, 8, 8, 2])
+    out = m(torch.randn(5, 4, requires_grad=True)).sum()
+    out.backward(retain_graph=True)
+    with pytest.raises(RuntimeError):
+        out.backward()
+
+
+def reference_pe(x: torch.Tensor, num_freqs: int) -> torch.Tensor:
+    freqs = 2.0 ** torch.arange(num_freqs, dtype=x.dtype)
+    scaled = (x[..., None] * freqs).flatten(-2)
+    return torch.cat([x, torch.sin(scaled), torch.cos(scaled)], dim=-1)
+
+
+@pytest.mark.parametrize("num_freqs", [1, 2, 4])
+def test_positional_encoding_matches_the_concatenation_and_its_gradient(num_freqs):
+    torch.manual_seed(2)
+    x = torch.randn(90, 5, requires_grad=True)
+    out, ref = positional_encoding(x, num_freqs), reference_pe(x, num_freqs)
+    torch.testing.assert_close(out, ref)
+    g = torch.randn_like(out)
+    torch.testing.assert_close(torch.autograd.grad(out, x, g)[0], torch.autograd.grad(ref, x, g)[0])
+    with torch.no_grad():
+        torch.testing.assert_close(positional_encoding(x, num_freqs), ref)
+    xd = torch.randn(6, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: positional_encoding(t, num_freqs), (xd,))
