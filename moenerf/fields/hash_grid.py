@@ -35,10 +35,13 @@ cube against a finest level of 2048 cells, about 3.5 finest cells; sampling at h
 cell, as for the grids, would cost 7x more samples for little gain.)
 
 Speed on the CPU: all levels and all 8 corners are computed in a handful of tensor ops in a
-level-major layout ([L, P, 8], so each level's gathers stay in one table region), gathered
-and weighed in one ``embedding_bag`` call and back-propagated by per-channel scatter-adds
-(see :func:`moenerf.fields.encoding.weighted_row_gather`); batches are processed in chunks of
-at most ``max_entries`` corner entries to bound the temporaries.
+level-major layout ([L, P, 8], so each level's gathers stay in one table region; each corner
+written in place into its column), gathered and weighed in one ``embedding_bag`` call and
+back-propagated by per-channel weighted histograms (see
+:func:`moenerf.fields.encoding.weighted_row_gather`); batches are processed in chunks of at
+most ``max_entries`` corner entries (2^22: a chunk's [L*P, 8] temporaries stay under glibc's
+32 MiB mmap threshold, so they reuse heap memory instead of faulting in fresh pages; 2^23 was
+about 10% slower per training step).
 """
 
 from __future__ import annotations
@@ -91,7 +94,7 @@ class HashEncoding(nn.Module):
         finest_resolution: int = 512,
         axis_scale: tuple[float, float, float] | list[float] = (1.0, 1.0, 1.0),
         init_range: float = 1e-4,
-        max_entries: int = 1 << 23,
+        max_entries: int = 1 << 22,
     ) -> None:
         super().__init__()
         if not 1 <= log2_table_size <= 30:
@@ -149,9 +152,10 @@ class HashEncoding(nn.Module):
         """Level-major stencils: idx [L*P, 8] (int32 rows of the table) and trilinear weights
         [L*P, 8] (zero outside the box).  Corner c = 4i + 2j + k is the vertex (x+i, y+j, z+k).
 
-        Everything is computed with the points on the innermost axis ([L, ..., P]) so each
-        op is one vectorised pass, then turned point-major with one transpose at the end:
-        broadcasting over a trailing axis of size 2 is many times slower on the CPU."""
+        The per-axis terms are computed with the points on the innermost axis ([L, 3, P]), so
+        each op is one vectorised pass (broadcasting over a trailing axis of size 2 is many
+        times slower on the CPU); each of the 8 corners is then written in place into its
+        column of the [L, P, 8] result, with no transposed copy."""
         dtype = self.table.dtype
         res, mult, offsets = self._constants(xn.device, dtype)
         p_count, L, nd = xn.shape[0], self.levels, self.num_dense
@@ -161,24 +165,39 @@ class HashEncoding(nn.Module):
         pos = u[None] * res[:, :, None]  # [L, 3, P] in cell units
         base = torch.minimum(pos.floor(), res[:, :, None] - 1.0)  # u = 1 falls in the last cell
         frac = pos - base
-        code = base.to(torch.long).mul_(mult[:, :, None])  # [L, 3, P]: the lower vertex's term
-        code = torch.stack([code, code + mult[:, :, None]], dim=2)  # [L, 3, 2, P]
-        code[nd:] &= (1 << self.log2_table_size) - 1
-        code[:, 0] += offsets[:, None, None]  # the x term carries the level offset (see __init__)
-        code = code.to(torch.int32)
-        cx, cy, cz = code[:, 0], code[:, 1], code[:, 2]  # [L, 2, P]
-        idx = torch.empty(L, 2, 2, 2, p_count, dtype=torch.int32, device=xn.device)
-        if nd:
-            torch.add((cx[:nd, :, None] + cy[:nd, None, :])[:, :, :, None], cz[:nd, None, None], out=idx[:nd])
-        if nd < L:
-            torch.bitwise_xor((cx[nd:, :, None] ^ cy[nd:, None, :])[:, :, :, None], cz[nd:, None, None], out=idx[nd:])
-        frac[:, 1] *= inside  # the outside mask rides on one axis' weights
-        one = torch.stack([torch.ones_like(frac[:, 0]), inside.expand_as(frac[:, 1]), torch.ones_like(frac[:, 2])], 1)
-        wf = torch.stack([one - frac, frac], dim=2)  # [L, 3, 2, P]
-        w = (wf[:, 0, :, None] * wf[:, 1, None, :])[:, :, :, None] * wf[:, 2, None, None]  # [L, 2, 2, 2, P]
-        idx = idx.view(L, 8, p_count).transpose(1, 2).reshape(L * p_count, 8)
-        w = w.view(L, 8, p_count).transpose(1, 2).reshape(L * p_count, 8)
-        return idx, w
+        lo = base.to(torch.long).mul_(mult[:, :, None])  # [L, 3, P]: the lower vertex's term
+        hi = lo + mult[:, :, None]
+        table_mask = (1 << self.log2_table_size) - 1
+        codes = []
+        for code in (lo, hi):
+            code[nd:] &= table_mask
+            code[:, 0] += offsets[:, None]  # the x term carries the level offset (see __init__)
+            codes.append(code.to(torch.int32))
+        cx, cy, cz = [(codes[0][:, a], codes[1][:, a]) for a in range(3)]  # [L, P] each
+        idx = torch.empty(L, p_count, 8, dtype=torch.int32, device=xn.device)
+        for i in (0, 1):
+            for j in (0, 1):
+                xy = torch.empty_like(cx[0])
+                if nd:
+                    torch.add(cx[i][:nd], cy[j][:nd], out=xy[:nd])
+                if nd < L:
+                    torch.bitwise_xor(cx[i][nd:], cy[j][nd:], out=xy[nd:])
+                for k in (0, 1):
+                    col = idx[:, :, 4 * i + 2 * j + k]
+                    if nd:
+                        torch.add(xy[:nd], cz[k][:nd], out=col[:nd])
+                    if nd < L:
+                        torch.bitwise_xor(xy[nd:], cz[k][nd:], out=col[nd:])
+        fy = frac[:, 1] * inside  # the outside mask rides on one axis' weights
+        wx, wy, wz = (1.0 - frac[:, 0], frac[:, 0]), (inside - fy, fy), (1.0 - frac[:, 2], frac[:, 2])
+        products = [wx[i] * wy[j] for i in (0, 1) for j in (0, 1)]
+        if torch.is_grad_enabled() and frac.requires_grad:  # differentiable in the positions
+            w = torch.stack([products[c // 2] * wz[c % 2] for c in range(8)], dim=-1)
+        else:
+            w = torch.empty(L, p_count, 8, dtype=dtype, device=xn.device)
+            for c in range(8):
+                torch.mul(products[c // 2], wz[c % 2], out=w[:, :, c])
+        return idx.view(L * p_count, 8), w.view(L * p_count, 8)
 
     def _encode(self, xn: Tensor) -> Tensor:
         p_count = xn.shape[0]
