@@ -225,8 +225,8 @@ def vm_corners(xn: Tensor, resolution: list[int], dtype: torch.dtype = torch.flo
         torch.add(il, 1, out=line_idx[:, i, 1])
         fa, fb = frac[a], frac[b] * inside  # zero weights outside the box
         gb = inside - fb
-        plane_w.append((gb * (1.0 - fa), gb * fa, fb * (1.0 - fa), fb * fa))
-        line_w.append((1.0 - frac[v], frac[v]))
+        plane_w.append(((gb, 1.0 - fa), (gb, fa), (fb, 1.0 - fa), (fb, fa)))  # factor pairs
+        line_w.append(((1.0 - frac[v],), (frac[v],)))
         plane_off += plane_sizes[i]
         line_off += line_sizes[i]
     plane_w = _stack_columns(plane_w, 4)
@@ -234,15 +234,21 @@ def vm_corners(xn: Tensor, resolution: list[int], dtype: torch.dtype = torch.flo
     return VMCorners(plane_idx.view(3 * p_count, 4), plane_w, line_idx.view(3 * p_count, 2), line_w, inside > 0, p_count)
 
 
-def _stack_columns(columns: list[tuple[Tensor, ...]], k: int) -> Tensor:
-    """[3P, k] from three tuples of k [P] vectors (pair i's column j is columns[i][j]), point-major."""
-    first = columns[0][0]
-    if torch.is_grad_enabled() and first.requires_grad:
-        return torch.stack([torch.stack(c, dim=-1) for c in columns], dim=1).view(-1, k)
+def _stack_columns(columns: list[tuple[tuple[Tensor, ...], ...]], k: int) -> Tensor:
+    """[3P, k] from three tuples of k columns, each the product of one or two [P] factors
+    (pair i's column j is the product of columns[i][j]), point-major.  Without autograd each
+    product is written straight into its strided column (no temporary, no copy)."""
+    first = columns[0][0][0]
+    if torch.is_grad_enabled() and any(f.requires_grad for cols in columns for col in cols for f in col):
+        prod = [[col[0] * col[1] if len(col) == 2 else col[0] for col in cols] for cols in columns]
+        return torch.stack([torch.stack(c, dim=-1) for c in prod], dim=1).view(-1, k)
     out = torch.empty(first.shape[0], 3, k, dtype=first.dtype, device=first.device)
     for i, cols in enumerate(columns):
         for j, col in enumerate(cols):
-            out[:, i, j] = col
+            if len(col) == 2:
+                torch.mul(col[0], col[1], out=out[:, i, j])
+            else:
+                out[:, i, j] = col[0]
     return out.view(-1, k)
 
 
