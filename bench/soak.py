@@ -83,6 +83,7 @@ class Service:
         self.env = service_env(env)
         self.api = None
         self.workers: list = []
+        self._client = None
 
     def start(self) -> None:
         from service.testing import start_api, start_worker
@@ -96,23 +97,31 @@ class Service:
                                                  concurrency=self.args.concurrency))
 
     def stop(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
         for proc in [self.api, *self.workers]:  # every worker ever started: killed ones are no-ops
             if proc is not None:
                 proc.stop()
 
-    def submit(self, seed: int, extra: list[str] = ()) -> str:
+    def http(self):
+        """One keep-alive client for every call: ``httpx.get`` builds a client (an SSL context,
+        ~0.1 CPU s) per call, which polling 8 jobs a second turned into most of a core."""
         import httpx
 
+        if self._client is None:
+            self._client = httpx.Client(base_url=self.base, headers=H, timeout=60)
+        return self._client
+
+    def submit(self, seed: int, extra: list[str] = ()) -> str:
         preset = [] if self.args.fake else [f"experiment={self.args.preset}"]
         body = {"overrides": [*preset, f"seed={seed}", *self.args.overrides, *extra]}
-        r = httpx.post(f"{self.base}/jobs", json=body, headers=H, timeout=60)
+        r = self.http().post("/jobs", json=body)
         r.raise_for_status()
         return r.json()["id"]
 
     def job(self, job_id: str) -> dict:
-        import httpx
-
-        return httpx.get(f"{self.base}/jobs/{job_id}", headers=H, timeout=60).json()
+        return self.http().get(f"/jobs/{job_id}").json()
 
 
 def wait_done(svc: Service, job_id: str, timeout: float) -> dict:

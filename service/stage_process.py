@@ -181,12 +181,48 @@ def serve() -> list[str] | int:
             answer({"id": request["id"], "pid": pid})
 
 
+def _exit_forked(argv: list[str]) -> None:
+    """Run a forked stage process's request and end it without the interpreter's finalization.
+
+    A normal exit of a fork of the server took 4.3 s here: finalization visits every object
+    the server imported, and each visit copies a page it shared with the server.  So, as
+    :mod:`multiprocessing` ends its forked children: the ``atexit`` handlers (MLflow's, the
+    stage's own), non-daemon threads joined, logs and stdio flushed, then ``os._exit``
+    (0.24 s).  Everything a stage writes is closed or committed before :func:`run` returns."""
+    import atexit
+    import signal
+    import traceback
+
+    status, interrupted = 1, False
+    try:
+        status = run(argv)
+    except SystemExit as exc:
+        status = exc.code if isinstance(exc.code, int) else 1
+    except KeyboardInterrupt:  # SIGINT, not a cancellation (that returns): end as Python would
+        interrupted = True
+    except BaseException:  # noqa: BLE001 - reported, then the process ends with status 1
+        traceback.print_exc()
+    finally:
+        for thread in threading.enumerate():
+            if thread is not threading.main_thread() and not thread.daemon:
+                thread.join()
+        atexit._run_exitfuncs()  # noqa: SLF001 - what interpreter shutdown would call
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        if interrupted:
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGINT)
+        os._exit(status)
+
+
 def main(argv: list[str]) -> int:
     if argv == ["serve"]:
-        argv = serve()
-        if isinstance(argv, int):
-            return argv
-        sys.argv[1:] = argv
+        request = serve()
+        if isinstance(request, int):
+            return request
+        sys.argv[1:] = request
+        _exit_forked(request)  # never returns
     return run(argv)
 
 
