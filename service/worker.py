@@ -128,8 +128,7 @@ def get_stage_runner() -> StageRunner:
 def _preload_stage_modules(**_: Any) -> None:
     from service.stage_process import preload
 
-    preload()
-    log.info("stage modules preloaded before the pool forks")
+    preload()  # (Celery sets up logging after this signal: nothing to log to yet)
 
 
 @signals.worker_process_init.connect
