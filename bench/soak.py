@@ -11,8 +11,8 @@ Phases, each in a fresh state folder (so no phase reuses another's stage cache):
    ends); prints both wall times and their ratio (the acceptance bound is 1.5);
 3. kills: ``--kill-rounds`` rounds; each submits a job, waits until one of its training stages
    has written a checkpoint, then SIGKILLs (alternately) the process running that stage (the
-   holder of its lease; in stack mode the Celery workers) or the API, restarts what the docs say to restart (the API; in stack mode a killed worker too),
-   and waits for the job.  A stage process killed must resume from its checkpoint (attempt 2,
+   holder of its lease; in stack mode the Celery workers) or the API, restarts what the docs
+   say to restart (the API; in stack mode a killed worker too), and waits for the job.  A stage process killed must resume from its checkpoint (attempt 2,
    start step > 0); after an API kill the stage goes on in its own process (attempt 1).
 
 A watchdog bounds every wait (``--job-timeout``): a job that does not end in time, a stage

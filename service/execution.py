@@ -69,13 +69,18 @@ def process_alive(pid: int) -> bool:
         return True  # no /proc (not Linux): trust kill(0)
 
 
+def owner_pid(owner: str) -> int | None:
+    """The pid in a lease owner ``host:pid:rest`` when it runs on this host, else None (the
+    rest may hold colons: a Celery task id)."""
+    host, _, rest = owner.partition(":")
+    pid = rest.partition(":")[0]
+    return int(pid) if host == socket.gethostname() and pid.isdigit() else None
+
+
 def holder_alive(owner: str) -> bool | None:
     """Whether the lease owner ``host:pid:nonce`` is alive; None when it runs on another host."""
-    host, _, rest = owner.partition(":")
-    if host != socket.gethostname():
-        return None
-    pid = rest.partition(":")[0]
-    return process_alive(int(pid)) if pid.isdigit() else None
+    pid = owner_pid(owner)
+    return None if pid is None else process_alive(pid)
 
 
 # ---- secrets out of logs ----------------------------------------------------------------------

@@ -51,11 +51,10 @@ log = logging.getLogger("service.executor")
 
 
 class ServerGone(RuntimeError):
-    """The stage server exited; ``status`` is its exit status."""
+    """The stage server exited (the message gives its exit status)."""
 
     def __init__(self, status: int | None):
         super().__init__(f"the stage server exited with status {status}")
-        self.status = status
 
 
 @dataclass
@@ -196,19 +195,20 @@ class LocalExecutor:
         for child in list(self.children.values()):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(child.pid, signal.SIGTERM)
-        deadline = time.monotonic() + grace
-        while any(c.poll() is None for c in self.children.values()) and time.monotonic() < deadline:
-            time.sleep(0.1)
+        self._wait_children(grace)
         for child in self.children.values():
             if child.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(child.pid, signal.SIGKILL)
-        deadline = time.monotonic() + 10
-        while any(c.poll() is None for c in self.children.values()) and time.monotonic() < deadline:
-            time.sleep(0.1)
+        self._wait_children(10.0)
         self.children.clear()
         if self._server is not None:
             self._server.close()
+
+    def _wait_children(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while any(c.poll() is None for c in self.children.values()) and time.monotonic() < deadline:
+            time.sleep(0.1)
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -269,7 +269,7 @@ class LocalExecutor:
         except ServerGone as exc:  # counted like a stage process that could not start its stage
             log.warning("job %s: %s not started: %s", job_id, task, exc)
             if task != "close":
-                self._count_early_exit((job_id, task), job_id, task, f"{exc} (see worker.log)")
+                self._early_exit((job_id, task), job_id, task, str(exc))
             return
         child = Child(pid, job_id, task, key, server)
         server.adopt(child)
@@ -296,13 +296,11 @@ class LocalExecutor:
                 # breaks the dead holder's lease and resumes it (attempts count each start)
                 log.warning("job %s: stage %s process killed by signal %d; resuming", child.job_id, child.task, -rc)
                 continue
-            self._early_exit(ident, child, rc)
+            self._early_exit(ident, child.job_id, child.task, f"the process of stage {child.task} exited with status {rc}")
 
-    def _early_exit(self, ident: tuple[str, str], child: Child, rc: int) -> None:
-        self._count_early_exit(ident, child.job_id, child.task,
-                               f"the process of stage {child.task} exited with status {rc}")
-
-    def _count_early_exit(self, ident: tuple[str, str], job_id: str, task: str, why: str) -> None:
+    def _early_exit(self, ident: tuple[str, str], job_id: str, task: str, why: str) -> None:
+        """A stage process that could not start its stage (or was never forked): after
+        ``stage_max_attempts`` of them the stage fails the job with ``why``."""
         job = self.store.get_job(job_id)
         stage = next((st for st in job.stages if st.name == task), None)
         if job.state not in ("queued", "running") or stage is None or stage.state in ("failed", "succeeded"):

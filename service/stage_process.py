@@ -51,7 +51,7 @@ EXIT_SOFTWARE = 70  # EX_SOFTWARE: the stage server cannot fork safely
 # and MLflow loaded (MLflow's SQL store module alone, with its ORM set-up: ~1 CPU s a stage).
 # torch._dynamo: fused Adam's first step imports it (~2 CPU s).
 PRELOAD = ("torch", "torch._dynamo", "mlflow", "mlflow.store.tracking.sqlalchemy_store", "matplotlib.pyplot",
-           "skimage.metrics", "moenerf.evaluate", "moenerf.moe", "moenerf.data.blender", "pipelines.stages",
+           "moenerf.evaluate", "moenerf.moe", "moenerf.data.blender", "pipelines.stages",
            "pipelines.train_stages", "pipelines.eval_stages", "pipelines.images", "service.execution",
            "service.mlflow_runs", "service.store")
 

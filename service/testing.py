@@ -156,6 +156,7 @@ def stage_holders(db_url: str, job_id: str) -> dict[str, int]:
     """Stage name -> pid of the process on this host that holds the stage's lease, for the
     running stages of ``job_id``.  A stage process is a fork of the stage server, so its
     command line does not name its stage; its lease does (``host:pid:nonce``)."""
+    from service.execution import owner_pid
     from service.store import JobStore
 
     store = JobStore(db_url)
@@ -163,10 +164,9 @@ def stage_holders(db_url: str, job_id: str) -> dict[str, int]:
         holders = {}
         for stage in store.get_job(job_id).stages:
             held = store.lock_owner(stage.key) if stage.state == "running" else None
-            if held is not None:
-                host, pid, _nonce = held[0].rsplit(":", 2)
-                if host == socket.gethostname():
-                    holders[stage.name] = int(pid)
+            pid = owner_pid(held[0]) if held is not None else None
+            if pid is not None:
+                holders[stage.name] = pid
         return holders
     finally:
         store.dispose()
