@@ -164,16 +164,32 @@ def measure_family(family: str, kwargs: dict, rays: int, samples: int, repeats: 
     }
 
 
-def _child(queue, code_root, *args) -> None:
+def set_allocator(choice: str) -> str:
+    """The C allocator of this (fresh) process, before torch allocates: ``heap`` is what the CLI
+    and every pipeline stage set (``moenerf.allocator.keep_heap``), ``system`` glibc's default.
+    The working tree's module is loaded by path, so a baseline revision gets the same setting."""
+    import importlib.util
+    import os
+
+    path = Path(__file__).resolve().parents[1] / "moenerf" / "allocator.py"
+    spec = importlib.util.spec_from_file_location("_bench_allocator", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    os.environ[module.ENV] = choice
+    return module.keep_heap()
+
+
+def _child(queue, code_root, allocator, *args) -> None:
     if code_root:  # another revision's moenerf, ahead of the working tree's
         sys.path.insert(0, code_root)
     try:
+        applied = set_allocator(allocator)
         import moenerf
 
         expected = Path(code_root or Path(__file__).resolve().parents[1]).resolve()
         if expected not in Path(moenerf.__file__).resolve().parents:
             raise RuntimeError(f"imported moenerf from {moenerf.__file__}, not from {expected}")
-        queue.put(measure_family(*args))
+        queue.put({**measure_family(*args), "allocator": applied})
     except Exception as e:  # report, do not hang the parent
         queue.put({"family": args[0], "error": f"{type(e).__name__}: {e}"})
 
@@ -191,9 +207,9 @@ def export_revision(rev: str) -> str:
     return out
 
 
-def run_child(ctx, code_root: str, *args) -> dict:
+def run_child(ctx, code_root: str, allocator: str, *args) -> dict:
     queue = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(queue, code_root, *args))
+    proc = ctx.Process(target=_child, args=(queue, code_root, allocator, *args))
     proc.start()
     row = queue.get()
     proc.join()
@@ -218,6 +234,10 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--baseline", default="", help="a git revision to measure beside the working tree (e.g. a commit of main)")
     p.add_argument("--rounds", type=int, default=2, help="with --baseline: alternations of the two codes per family")
+    p.add_argument("--allocator", choices=("heap", "system"), default="heap",
+                   help="the working tree's C allocator: heap (what the CLI and the stages set) or glibc's default")
+    p.add_argument("--baseline-allocator", choices=("heap", "system"), default="system",
+                   help="the baseline's: system (what its CLI had before moenerf.allocator) or heap (same as the tree)")
     args = p.parse_args()
 
     from moenerf.fields import families
@@ -244,12 +264,12 @@ def main() -> None:
         for family in wanted:
             child_args = (family, all_kwargs[family], args.rays, args.samples, args.repeats, args.threads)
             if not baseline_root:
-                rows.append(run_child(ctx, "", *child_args))
+                rows.append(run_child(ctx, "", args.allocator, *child_args))
                 continue
             mine, theirs = [], []
             for _ in range(max(1, args.rounds)):
-                mine.append(run_child(ctx, "", *child_args))
-                theirs.append(run_child(ctx, baseline_root, *child_args))
+                mine.append(run_child(ctx, "", args.allocator, *child_args))
+                theirs.append(run_child(ctx, baseline_root, args.baseline_allocator, *child_args))
             rows.append(best(mine))
             base_rows.append(best(theirs))
     finally:
@@ -264,9 +284,11 @@ def main() -> None:
         if "error" not in r and "error" not in b:
             r["train x baseline"] = r["train samples/s"] / b["train samples/s"]
             r["render x baseline"] = r["render samples/s"] / b["render samples/s"]
+            r["density x baseline"] = r["density samples/s"] / b["density samples/s"]
     print(f"{args.rays} rays x {args.samples} samples = {args.rays * args.samples:,} points per batch, "
           f"{args.threads} threads, kwargs from {args.source}{', matched to ' + args.match if args.match else ''}; "
-          f"float32 matmul ceiling {ceiling:.1f} GFLOP/s (best of before/after)")
+          f"float32 matmul ceiling {ceiling:.1f} GFLOP/s (best of before/after); allocator {args.allocator}"
+          + (f", baseline's {args.baseline_allocator}" if args.baseline else ""))
     print_table(rows, "families side by side (median of %d%s)" % (
         args.repeats, f", best of {args.rounds} rounds alternated with {args.baseline}" if args.baseline else ""))
     if base_rows:

@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from moenerf.allocator import keep_heap
+
 RUN_CONFIG = "run.json"
 FIELD_CHECKPOINT = "field.pt"
 
@@ -490,6 +492,7 @@ def main(argv: list[str] | None = None) -> int:
             print(help_set(pre.parse_known_args(argv[1:])[0].expert))
             return 0
         args = build_parser().parse_args(argv)
+        keep_heap()  # large tensors reuse freed memory (moenerf.allocator); MOENERF_MALLOC=system opts out
         return args.func(args)
     except (ValueError, FileNotFoundError, KeyError, NotADirectoryError, PermissionError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__

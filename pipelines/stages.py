@@ -219,9 +219,13 @@ def stage_seed(spec: StageSpec) -> int:
 
 
 def _prepare(ctx: StageContext) -> None:
-    """Per-stage process state: thread count and seeds (no leak from the previous job)."""
+    """Per-stage process state: thread count, the C allocator and seeds (no leak from the previous job)."""
     import numpy as np
     import torch
+
+    from moenerf.allocator import keep_heap
+
+    keep_heap()  # large tensors reuse freed heap memory; once per process, MOENERF_MALLOC=system opts out
 
     threads = int(ctx.spec.runtime.get("threads") or 0)
     if threads > 0:
