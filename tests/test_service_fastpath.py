@@ -206,3 +206,88 @@ def test_a_base_is_composed_once_for_concurrent_requests(tmp_path):
     for t in threads:
         t.join(5)
     assert len(calls) == 1 and len(got) == 8 and len({id(g) for g in got}) == 1
+
+
+# ---- the job rows, inserted as driver SQL --------------------------------------------------------
+
+
+def _stored_rows(store, job_id: str) -> dict[str, list[dict]]:
+    """Every column of a job's rows as the driver returns them (SQLite: the stored text)."""
+    out = {}
+    for table, where in (("idempotency_keys", "job_id"), ("jobs", "id"), ("stages", "job_id")):
+        with store.engine.connect() as conn:
+            cur = conn.exec_driver_sql(f"SELECT * FROM {table} WHERE {where} = '{job_id}'")
+            names = list(cur.keys())
+            out[table] = [{n: v for n, v in zip(names, row) if n not in ("id", "job_id")} for row in cur.fetchall()]
+    return out
+
+
+def _compare_inserts(url: str) -> None:
+    """``JobStore.submit``'s driver SQL stores exactly what SQLAlchemy's Core INSERTs stored
+    (every column, JSON text and timestamps included), and reads back the same."""
+    import datetime as dt
+
+    from sqlalchemy import insert
+
+    from service.store import JobStore, NewJob, NewStage
+    from service.store.models import IdempotencyKey, Job, Stage
+
+    store = JobStore(url)
+    store.create_schema()
+    try:
+        spec = {"name": "pretrain/0", "config": {"lr": 1e-3, "sizes": [1, 2.5, None, True], "text": "é ü \u2603 \"q\""},
+                "deps": [], "key": "k0", "runtime": {}}
+        new = NewJob(request={"overrides": ["seed=1"], "name": "x\u00e9"}, overrides=["seed=1", "a='b c'"],
+                     config={"seed": 1, "nested": {"f": 0.1, "n": None, "l": [[1], {"a": "b"}]}},
+                     stages=[NewStage(name=f"s{i}", kind="pretrain", key=f"key{i}", deps=[f"s{i - 1}"] if i else [],
+                                      spec={**spec, "name": f"s{i}"}) for i in range(3)],
+                     name=None, plan_meta={"name": "m", "experts": 3})
+        made = store.submit(owner_hash="o" * 64, owner_name="alice", jobs=[new], idempotency_key="key-1", fingerprint="f")
+        job_id = made.job_ids[0]
+        fast = _stored_rows(store, job_id)
+        # the same rows through SQLAlchemy's Core insert (what submit did before)
+        with store.engine.connect() as conn:
+            created = conn.exec_driver_sql(f"SELECT created_at FROM jobs WHERE id = '{job_id}'").scalar()
+        with store.writing() as conn:
+            now = store.get_job(job_id).created_at
+            assert isinstance(now, dt.datetime)
+            other = "00000000-0000-0000-0000-000000000000"
+            conn.execute(insert(IdempotencyKey.__table__).values(owner_hash="o" * 64, key="key-2", fingerprint="f",
+                                                                 job_id=other, sweep_id=None, created_at=now))
+            conn.execute(insert(Job.__table__), [{
+                "id": other, "owner_hash": "o" * 64, "owner_name": "alice", "name": None, "sweep_id": None,
+                "sweep_index": None, "state": "queued", "request": new.request, "overrides": new.overrides,
+                "config": new.config, "plan_meta": new.plan_meta, "round": 0, "created_at": now}])
+            conn.execute(insert(Stage.__table__), [
+                {"job_id": other, "position": i, "name": st.name, "kind": st.kind, "key": st.key, "deps": st.deps,
+                 "spec": st.spec, "state": "pending", "attempts": 0} for i, st in enumerate(new.stages)])
+        core = _stored_rows(store, other)
+        assert created is not None
+        for rows in (fast, core):
+            for row in rows["idempotency_keys"]:
+                row.pop("key")
+        assert fast == core
+        assert len(fast["stages"]) == 3
+        read = store.get_job(job_id)
+        assert [s.spec for s in read.stages] == [st.spec for st in new.stages]
+        assert read.config == new.config and read.request == new.request and read.overrides == new.overrides
+        # a used key still replays through the driver SQL's IntegrityError
+        again = store.submit(owner_hash="o" * 64, owner_name="alice", jobs=[new], idempotency_key="key-1", fingerprint="f")
+        assert not again.created and again.job_ids == [job_id]
+    finally:
+        store.dispose()
+
+
+def test_the_driver_sql_insert_stores_what_the_core_insert_stored(tmp_path):
+    _compare_inserts(f"sqlite:///{tmp_path / 'jobs.sqlite'}")
+
+
+@pytest.mark.services
+def test_the_driver_sql_insert_stores_what_the_core_insert_stored_on_postgresql():
+    from service.testing import pg_database, services_available
+
+    missing = services_available()
+    if missing:
+        pytest.skip(missing)
+    with pg_database("moenerf_test") as url:
+        _compare_inserts(url)

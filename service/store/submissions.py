@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import uuid
 from collections.abc import Sequence
 from types import SimpleNamespace
 from typing import Any
 
-from sqlalchemy import func, insert, select
+from sqlalchemy import JSON, Table, func, insert, select
+from sqlalchemy.engine import Connection, Dialect
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import selectinload
 
@@ -29,6 +31,45 @@ def _record(model: type, row: dict[str, Any], **extra: Any) -> SimpleNamespace:
 _COLUMNS: dict[type, tuple[str, ...]] = {}
 
 
+class _Insert:
+    """A multi-row INSERT of one table's given columns, compiled once per dialect and run as
+    driver SQL: each value goes through its column type's own bind processor, as
+    ``conn.execute(insert(table), rows)`` would send it, except JSON values, which are
+    serialised here by the dialect's JSON serialiser (the one SQLAlchemy would call; the
+    SQL casts the text to JSON where the dialect needs it).  Compiling, caching and
+    processing ~20 rows of a job in SQLAlchemy cost more than the database's own work."""
+
+    def __init__(self, table: Table, columns: tuple[str, ...], dialect: Dialect):
+        compiled = insert(table).inline().compile(dialect=dialect, column_keys=list(columns))
+        self.sql = compiled.string
+        self.positional = compiled.positiontup  # qmark/numeric/format styles: the columns in order; None: named
+        dumps = getattr(dialect, "_json_serializer", None) or json.dumps
+        self.columns = columns
+        self.procs: list[Any] = []
+        for name in columns:
+            kind = table.c[name].type
+            if isinstance(kind, JSON):
+                self.procs.append(lambda value, dumps=dumps: None if value is None else dumps(value))
+            else:
+                self.procs.append(kind._cached_bind_processor(dialect))
+        # every parameter is one of ours (a column default SQLAlchemy would fill in is not)
+        if sorted(compiled.params) != sorted(columns) or sorted(self.positional or columns) != sorted(columns):
+            raise ValueError(f"INSERT INTO {table.name}: parameters {sorted(compiled.binds)}, columns {sorted(columns)}")
+
+    def run(self, conn: Connection, rows: list[dict[str, Any]]) -> None:
+        processed = []
+        for row in rows:
+            values = {name: row[name] if proc is None else proc(row[name]) for name, proc in zip(self.columns, self.procs)}
+            processed.append(values if self.positional is None else tuple(values[name] for name in self.positional))
+        conn.exec_driver_sql(self.sql, processed if len(processed) > 1 else processed[0])
+
+
+_JOB_COLUMNS = ("id", "owner_hash", "owner_name", "name", "sweep_id", "sweep_index", "state", "request", "overrides",
+                "config", "plan_meta", "round", "created_at")
+_STAGE_COLUMNS = ("job_id", "position", "name", "kind", "key", "deps", "spec", "state", "attempts")
+_KEY_COLUMNS = ("owner_hash", "key", "fingerprint", "job_id", "sweep_id", "created_at")
+
+
 class SubmissionsMixin(StoreBase):
 
     def submit(
@@ -43,8 +84,9 @@ class SubmissionsMixin(StoreBase):
     ) -> Submission:
         """Persist one job (or a sweep of jobs) atomically; a known Idempotency-Key replays.
 
-        The rows go in as a few multi-row INSERTs (the ORM's unit of work spent ~10 ms on a
-        job's 17 stages), the idempotency key in the same transaction: a second submission
+        The rows go in as a few INSERTs run as driver SQL (:class:`_Insert`; the ORM's unit of
+        work spent ~10 ms on a job's 17 stages, SQLAlchemy's Core ~1 ms more than the driver),
+        the idempotency key in the same transaction: a second submission
         under a used key fails on its primary key and replays the first.  A created
         submission carries its job records (``Submission.jobs``: plain objects with the
         attributes ``get_job`` would read back), so the API answers without reading them."""
@@ -65,18 +107,19 @@ class SubmissionsMixin(StoreBase):
                              "deps": list(st.deps), "spec": st.spec, "state": StageState.pending.value, "attempts": 0}
                             for i, st in enumerate(new.stages)])
             stage_rows += per_job[-1]
+        inserts = self._inserts()
         try:
             with self.writing() as s:
                 if idempotency_key:  # first: a used key fails before the big rows are written
-                    s.execute(insert(IdempotencyKey.__table__).values(
-                        owner_hash=owner_hash, key=idempotency_key, fingerprint=fingerprint,
-                        job_id=None if sweep_id else job_ids[0], sweep_id=sweep_id, created_at=now))
+                    inserts["key"].run(s, [{"owner_hash": owner_hash, "key": idempotency_key, "fingerprint": fingerprint,
+                                            "job_id": None if sweep_id else job_ids[0], "sweep_id": sweep_id,
+                                            "created_at": now}])
                 if sweep_id:
                     s.execute(insert(Sweep.__table__).values(id=sweep_id, owner_hash=owner_hash, owner_name=owner_name,
                                                              request=sweep_request, created_at=now))
-                s.execute(insert(Job.__table__), job_rows)
+                inserts["job"].run(s, job_rows)
                 if stage_rows:
-                    s.execute(insert(Stage.__table__), stage_rows)
+                    inserts["stage"].run(s, stage_rows)
         except IntegrityError:
             # the key was used before (or a concurrent retry with it committed first): its submission
             if idempotency_key:
@@ -86,6 +129,17 @@ class SubmissionsMixin(StoreBase):
             raise
         records = [_record(Job, row, stages=[_record(Stage, st) for st in stages]) for row, stages in zip(job_rows, per_job)]
         return Submission(created=True, job_ids=job_ids, sweep_id=sweep_id, jobs=records)
+
+    def _inserts(self) -> dict[str, _Insert]:
+        inserts = getattr(self, "_compiled_inserts", None)
+        if inserts is None:
+            dialect = self.engine.dialect
+            inserts = self._compiled_inserts = {
+                "key": _Insert(IdempotencyKey.__table__, _KEY_COLUMNS, dialect),
+                "job": _Insert(Job.__table__, _JOB_COLUMNS, dialect),
+                "stage": _Insert(Stage.__table__, _STAGE_COLUMNS, dialect),
+            }
+        return inserts
 
     def replay(self, owner_hash: str, key: str, fingerprint: str) -> Submission | None:
         """The earlier submission under this Idempotency-Key, if any (IdempotencyConflict when
