@@ -161,6 +161,50 @@ def test_a_new_jobs_answer_is_the_job_as_read_back(tmp_path):
             assert replayed.json() == read.json()
 
 
+def test_a_replayed_jobs_answer_is_the_job_as_read_back_in_every_state(tmp_path):
+    """An idempotent retry answers from ``get_job_record`` (Core rows), GET from the ORM's
+    ``get_job``: the same JSON while the job runs (a stage's progress, timings, MLflow links),
+    fails and succeeds."""
+    from service.testing import FakePlanner
+
+    settings = Settings(state_dir=tmp_path / "state", data_root=tmp_path / "data", api_tokens=f"alice:{TOKEN}",
+                        mlflow_ui_url="http://mlflow.example/")
+    app = create_app(settings, planner=FakePlanner(settings), embedded_worker=False)
+    headers = {"Authorization": f"Bearer {TOKEN}"}
+    with TestClient(app) as client:
+        store = app.state.store
+        body = {"overrides": ["fake.experts=2", "seed=4"], "name": "states"}
+        post = lambda: client.post("/jobs", json=body, headers={**headers, "Idempotency-Key": 'k-' + '-'.join(body['overrides'])})  # noqa: E731
+        job_id = post().json()["id"]
+        names = [st.name for st in store.get_job(job_id).stages]
+        assert len(names) >= 3
+
+        def same() -> None:
+            replayed = post()
+            assert replayed.status_code == 202 and replayed.headers.get("Idempotent-Replayed") == "true"
+            assert replayed.json() == client.get(f"/jobs/{job_id}", headers=headers).json()
+
+        same()
+        store.set_parent_run(job_id, "parent-run", "7")
+        assert store.start_stage(job_id, names[0], 0, 3).action == "run"
+        store.record_progress(job_id, names[0], {"step": 5, "steps": 10, "eta_seconds": 1.5})
+        same()
+        store.finish_stage(job_id, names[0], {"cached": False, "training": {"seconds": 2.0}}, "run-0")
+        assert store.start_stage(job_id, names[1], 0, 3).action == "run"
+        same()
+        store.fail_stage(job_id, names[1], "it broke")
+        same()
+        assert store.get_job(job_id).state == "failed"
+        assert post().json()["state"] == "failed"
+        body = {"overrides": ["fake.experts=1", "seed=5"]}  # no name; it succeeds with results
+        job_id = post().json()["id"]
+        for name in [st.name for st in store.get_job(job_id).stages]:
+            assert store.start_stage(job_id, name, 0, 3).action == "run"
+            store.finish_stage(job_id, name, {"cached": True}, None)
+        assert store.finalize(job_id, 0, {"psnr": 31.5, "table": [{"m": 1}]}) == "succeeded"
+        same()
+
+
 # ---- the planner's caches ------------------------------------------------------------------------
 
 

@@ -148,8 +148,8 @@ async def submit_job(
 def _submit_job(request: Request, response: Response, caller: Principal, data: dict[str, Any], key: str | None) -> Response:
     planner = request.app.state.planner
     replay = _submit(request, response, caller, "job", data, key, lambda data: [planner.plan_job(data)])
-    # a new job's records came back from the insert; a replayed one is read
-    job = replay.jobs[0] if replay.jobs else request.app.state.store.get_job(replay.job_ids[0], caller.owner_hash)
+    # a new job's records came back from the insert; a replayed one is read (as plain records too)
+    job = replay.jobs[0] if replay.jobs else request.app.state.store.get_job_record(replay.job_ids[0], caller.owner_hash)
     response.headers["Location"] = f"/jobs/{job.id}"
     return _answer(job_out(request, job), response, status.HTTP_202_ACCEPTED)
 
