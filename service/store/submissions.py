@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from types import SimpleNamespace
 from typing import Any
 
-from sqlalchemy import JSON, Table, func, insert, select
+from sqlalchemy import JSON, Table, bindparam, func, insert, select
 from sqlalchemy.engine import Connection, Dialect
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import selectinload
@@ -144,10 +144,8 @@ class SubmissionsMixin(StoreBase):
     def replay(self, owner_hash: str, key: str, fingerprint: str) -> Submission | None:
         """The earlier submission under this Idempotency-Key, if any (IdempotencyConflict when
         the key came with another request)."""
-        keys = IdempotencyKey.__table__.c
-        with self.reading_rows() as s:  # Core: the ORM session and loading cost more than the query
-            row = s.execute(select(keys.fingerprint, keys.job_id, keys.sweep_id)
-                            .where(keys.owner_hash == owner_hash, keys.key == key)).first()
+        with self.reading_rows() as s:  # driver SQL: SQLAlchemy's statement handling cost more than the query
+            row = s.exec_driver_sql(self._key_lookup(), self._key_params(owner_hash, key)).first()
             if row is None:
                 return None
             if row.fingerprint != fingerprint:
@@ -156,6 +154,23 @@ class SubmissionsMixin(StoreBase):
                 ids = s.scalars(select(Job.id).where(Job.sweep_id == row.sweep_id).order_by(Job.sweep_index)).all()
                 return Submission(created=False, job_ids=list(ids), sweep_id=row.sweep_id)
             return Submission(created=False, job_ids=[row.job_id])
+
+    def _key_lookup(self) -> str:
+        """The key's SELECT as the dialect's SQL, compiled once (its columns are plain strings:
+        no bind or result processing to apply)."""
+        sql = getattr(self, "_key_lookup_sql", None)
+        if sql is None:
+            keys = IdempotencyKey.__table__.c
+            compiled = (select(keys.fingerprint, keys.job_id, keys.sweep_id)
+                        .where(keys.owner_hash == bindparam("owner_hash"), keys.key == bindparam("key"))
+                        .compile(dialect=self.engine.dialect))
+            sql = self._key_lookup_sql = compiled.string
+            self._key_positional = compiled.positiontup
+        return sql
+
+    def _key_params(self, owner_hash: str, key: str) -> tuple | dict:
+        params = {"owner_hash": owner_hash, "key": key}
+        return params if self._key_positional is None else tuple(params[name] for name in self._key_positional)
 
     # --- reads -----------------------------------------------------------------------------
 
