@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import os
 import re
 from pathlib import Path
 
@@ -52,12 +54,17 @@ def redact_uri(uri: str) -> str:
 def shown_uri(settings: Settings, uri: str) -> str:
     """A SQLite store's URI relative to the server's current folder when it lies inside it
     (what ``mlflow ui`` run there takes); credentials masked."""
+    return _shown_uri(uri, os.getcwd(), settings.state_dir)
+
+
+@functools.lru_cache(maxsize=64)  # every answer shows it: the path arithmetic once per uri and folder
+def _shown_uri(uri: str, cwd: str, state_dir: Path) -> str:
     if uri.startswith("sqlite:///"):
         path = Path(uri[len("sqlite:///"):])
         try:
-            return f"sqlite:///{path.relative_to(Path.cwd())}"
+            return f"sqlite:///{path.relative_to(Path(cwd))}"
         except ValueError:
-            return f"sqlite:///<state>/{path.name}" if path.parent == settings.state_dir else "sqlite:///<server path>"
+            return f"sqlite:///<state>/{path.name}" if path.parent == state_dir else "sqlite:///<server path>"
     return redact_uri(uri)
 
 
