@@ -88,6 +88,10 @@ class Planner:
         """``compose_config`` (pure, but ~1 s of Hydra work), memoised per override list and
         state of the conf/ folder: retries and sweeps over the same points compose once, and
         concurrent requests for one config wait for a single composition."""
+        return self._compose_text(overrides)[0]
+
+    def _compose_text(self, overrides: list[str]) -> tuple[dict[str, Any], str]:
+        """``_compose``'s config and its ``json.dumps`` text (what the cache holds)."""
         from pipelines.config import ConfigValidationError
 
         overrides = normalise(overrides)
@@ -97,7 +101,7 @@ class Planner:
             hit = self._cache.get(key)
             if hit is not None:
                 self._cache.move_to_end(key)
-                return json.loads(hit)
+                return json.loads(hit), hit
             pending = self._inflight.get(key)
             owner = pending is None
             if owner:  # the first request for this key composes; concurrent ones wait for it
@@ -106,7 +110,7 @@ class Planner:
             result = pending.result()
             if isinstance(result, RequestInvalid):
                 raise RequestInvalid(result.field, result.reason)
-            return json.loads(result)
+            return json.loads(result), result
         try:
             cfg: dict[str, Any] | RequestInvalid = self.composer.compose(overrides, stamp)
         except ConfigValidationError as exc:
@@ -132,7 +136,7 @@ class Planner:
         pending.set_result(frozen)
         if isinstance(cfg, RequestInvalid):
             raise cfg
-        return cfg
+        return cfg, frozen
 
     def builtin_scenes(self) -> list[dict[str, Any]]:
         return plain_copy(self._builtin_scenes())
@@ -225,43 +229,48 @@ class Planner:
             except Exception:  # noqa: BLE001 - a broken preset is reported to the request that uses it
                 pass
 
-    def _planned(self, overrides: list[str]) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any]]:
-        """(config, stage specs, plan meta) of composed overrides, memoised alongside the
-        composition; not for dataset scenes, whose stage keys hash the files on disk now."""
+    def _planned(self, overrides: list[str]) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any], str, list[str]]:
+        """(config, stage specs, plan meta, the config's and each spec's ``json.dumps`` text)
+        of composed overrides, memoised alongside the composition; not for dataset scenes,
+        whose stage keys hash the files on disk now.  The texts are what the cache holds and
+        what the job store writes: each is serialised once."""
         from pipelines.graph import build_plan
 
         key = (tuple(normalise(overrides)), self._conf_fingerprint())
         with self._cache_lock:
             hit = self._plans.get(key)
         if hit is not None:
-            cfg, specs, meta = json.loads(hit)
-            return cfg, specs, meta
-        cfg = self._compose(overrides)
+            cfg_text, spec_texts, meta_text = hit
+            return json.loads(cfg_text), [json.loads(t) for t in spec_texts], json.loads(meta_text), cfg_text, list(spec_texts)
+        cfg, cfg_text = self._compose_text(overrides)
         check_config(cfg, overrides)
         # _compose returns validate()'s result: no second pass. Stage keys and meta never depend on the job's name
         plan = build_plan(cfg, validated=True, lpips_key=self._lpips_key(cfg))
-        # the specs as StageSpec.to_dict gives them, uncopied: this result is copied once, below
+        # the specs as StageSpec.to_dict gives them, uncopied: the cache keeps their text, not them
         specs = [{"name": s.name, "kind": s.kind, "config": s.config, "deps": s.deps, "key": s.key, "runtime": s.runtime}
                  for s in plan.stages]
-        result = (cfg, specs, dict(plan.meta))
+        spec_texts = [json.dumps(s) for s in specs]
+        meta = dict(plan.meta)
         if (cfg.get("scene") or {}).get("kind") != "dataset":
-            frozen = json.dumps(result)  # as in _compose: hits decode their own copy, the caller keeps this one
+            frozen = (cfg_text, tuple(spec_texts), json.dumps(meta))  # as in _compose: hits decode their own copy
             with self._cache_lock:
                 self._plans[key] = frozen
                 while len(self._plans) > self.CACHE_SIZE:
                     self._plans.popitem(last=False)
-        return result
+        return cfg, specs, meta, cfg_text, spec_texts
 
     def plan(self, user_overrides: list[str], request: dict[str, Any], name: str | None,
              shown: list[str] | None = None) -> NewJob:
         """``user_overrides`` composed with the server's; the job record keeps ``shown``."""
         check_override_values(user_overrides)
-        cfg, specs, meta = self._planned(user_overrides + self.server_overrides())
+        cfg, specs, meta, cfg_text, spec_texts = self._planned(user_overrides + self.server_overrides())
         if name:
             cfg["name"] = meta["name"] = name
-        stages = [NewStage(name=s["name"], kind=s["kind"], key=s["key"], deps=list(s["deps"]), spec=s) for s in specs]
+            cfg_text = None  # the config changed: the store serialises it
+        stages = [NewStage(name=s["name"], kind=s["kind"], key=s["key"], deps=list(s["deps"]), spec=s, spec_json=text)
+                  for s, text in zip(specs, spec_texts)]
         return NewJob(request=request, overrides=list(user_overrides if shown is None else shown), config=cfg,
-                      stages=stages, name=name or meta.get("name"), plan_meta=meta)
+                      stages=stages, name=name or meta.get("name"), plan_meta=meta, config_json=cfg_text)
 
     def plan_job(self, body: dict[str, Any]) -> NewJob:
         check_body(body)

@@ -15,6 +15,7 @@ The plain composition path against Hydra's full composition is in test_service_c
 from __future__ import annotations
 
 import copy
+import json
 import threading
 import time
 
@@ -218,6 +219,11 @@ def test_a_cached_plan_is_the_plan_first_made_and_both_are_the_full_compositions
         body = {"overrides": ["experiment=tiny", "seed=5", "moe.lambda_aux=0.01"], "name": "n"}
         first = planner.plan_job(body)
         again = planner.plan_job(body)  # from the cache's JSON snapshot
+        for job in (first, again):  # the texts the store writes are the specs' (the config's: a name changed it)
+            assert job.config_json is None
+            assert [s.spec_json for s in job.stages] == [json.dumps(s.spec) for s in job.stages]
+        unnamed = planner.plan_job({"overrides": body["overrides"]})
+        assert unnamed.config_json == json.dumps(unnamed.config)
         for job in (first, again):
             job.config.pop("name")
         assert again.config == first.config
@@ -281,10 +287,13 @@ def _compare_inserts(url: str) -> None:
     try:
         spec = {"name": "pretrain/0", "config": {"lr": 1e-3, "sizes": [1, 2.5, None, True], "text": "é ü \u2603 \"q\""},
                 "deps": [], "key": "k0", "runtime": {}}
+        config = {"seed": 1, "nested": {"f": 0.1, "n": None, "l": [[1], {"a": "b"}]}}
+        specs = [{**spec, "name": f"s{i}"} for i in range(3)]
+        # the first two stages' specs and the config come with the planner's text, the last without
         new = NewJob(request={"overrides": ["seed=1"], "name": "x\u00e9"}, overrides=["seed=1", "a='b c'"],
-                     config={"seed": 1, "nested": {"f": 0.1, "n": None, "l": [[1], {"a": "b"}]}},
+                     config=config, config_json=json.dumps(config),
                      stages=[NewStage(name=f"s{i}", kind="pretrain", key=f"key{i}", deps=[f"s{i - 1}"] if i else [],
-                                      spec={**spec, "name": f"s{i}"}) for i in range(3)],
+                                      spec=specs[i], spec_json=json.dumps(specs[i]) if i < 2 else None) for i in range(3)],
                      name=None, plan_meta={"name": "m", "experts": 3})
         made = store.submit(owner_hash="o" * 64, owner_name="alice", jobs=[new], idempotency_key="key-1", fingerprint="f")
         job_id = made.job_ids[0]

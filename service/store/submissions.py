@@ -44,6 +44,7 @@ class _Insert:
         self.sql = compiled.string
         self.positional = compiled.positiontup  # qmark/numeric/format styles: the columns in order; None: named
         dumps = getattr(dialect, "_json_serializer", None) or json.dumps
+        self.takes_text = dumps is json.dumps  # text the planner made with json.dumps is what dumps makes
         self.columns = columns
         self.procs: list[Any] = []
         for name in columns:
@@ -56,10 +57,15 @@ class _Insert:
         if sorted(compiled.params) != sorted(columns) or sorted(self.positional or columns) != sorted(columns):
             raise ValueError(f"INSERT INTO {table.name}: parameters {sorted(compiled.binds)}, columns {sorted(columns)}")
 
-    def run(self, conn: Connection, rows: list[dict[str, Any]]) -> None:
+    def run(self, conn: Connection, rows: list[dict[str, Any]], texts: list[dict[str, str]] | None = None) -> None:
+        """``texts``: per row, JSON columns' values already serialised by ``json.dumps``."""
+        if not self.takes_text:
+            texts = None
         processed = []
-        for row in rows:
-            values = {name: row[name] if proc is None else proc(row[name]) for name, proc in zip(self.columns, self.procs)}
+        for index, row in enumerate(rows):
+            given = texts[index] if texts else {}
+            values = {name: given[name] if name in given else row[name] if proc is None else proc(row[name])
+                      for name, proc in zip(self.columns, self.procs)}
             processed.append(values if self.positional is None else tuple(values[name] for name in self.positional))
         conn.exec_driver_sql(self.sql, processed if len(processed) > 1 else processed[0])
 
@@ -117,9 +123,10 @@ class SubmissionsMixin(StoreBase):
                 if sweep_id:
                     s.execute(insert(Sweep.__table__).values(id=sweep_id, owner_hash=owner_hash, owner_name=owner_name,
                                                              request=sweep_request, created_at=now))
-                inserts["job"].run(s, job_rows)
+                inserts["job"].run(s, job_rows, [{"config": new.config_json} if new.config_json else {} for new in jobs])
                 if stage_rows:
-                    inserts["stage"].run(s, stage_rows)
+                    inserts["stage"].run(s, stage_rows, [{"spec": st.spec_json} if st.spec_json else {}
+                                                         for new in jobs for st in new.stages])
         except IntegrityError:
             # the key was used before (or a concurrent retry with it committed first): its submission
             if idempotency_key:

@@ -12,6 +12,9 @@ class NewStage:
     key: str
     deps: list[str]
     spec: dict[str, Any]
+    # ``json.dumps(spec)`` when the planner has it already (its cache holds it): the store
+    # writes it instead of serialising ``spec`` again; it must be exactly that text
+    spec_json: str | None = field(default=None, repr=False, compare=False)
 
 @dataclass
 class NewJob:
@@ -21,6 +24,7 @@ class NewJob:
     stages: list[NewStage]
     name: str | None = None
     plan_meta: dict[str, Any] = field(default_factory=dict)
+    config_json: str | None = field(default=None, repr=False, compare=False)  # json.dumps(config), as spec_json
 
 @dataclass
 class Submission:
