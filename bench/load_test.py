@@ -7,6 +7,13 @@ at a running one, then runs ``--clients`` concurrent clients from this process u
 submission carries its own Idempotency-Key; ``--retry-share`` of them are sent a second time
 with the same key (a client retrying), which must return the same job.
 
+The clients are asyncio tasks of this process, each a closed loop on its own HTTP/1.1
+keep-alive connection (:class:`Connection`, written on asyncio streams: httpx's client cost
+~3-5 ms of CPU per request, as much as the API's submit path, on a 2-core machine where
+the API needs the other core).  A submission's latency runs from writing its request to
+holding its whole answer, JSON-decoded; every answer's status must be 202 and its job id is
+checked (a retry's must be the first's; all of them are listed back at the end).
+
 Prints p50/p99 submit latency (first submissions and retries separately), throughput,
 whether each submission created exactly one job, and the API's resident memory (VmRSS and
 its peak VmHWM from /proc).
@@ -24,12 +31,15 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import json
 import random
 import shutil
 import statistics
 import sys
 import tempfile
 import time
+import urllib.parse
 import uuid
 from pathlib import Path
 
@@ -91,6 +101,50 @@ def start_server(args, tmp: Path):
     return proc, f"http://127.0.0.1:{port}"
 
 
+class Connection:
+    """One client's HTTP/1.1 keep-alive connection, on asyncio streams.
+
+    The bench's clients share the machine with the API (2 cores here): httpx's client spent
+    ~3-5 ms of CPU per request, as much as the API's submit path, so the clients write the
+    request and parse the answer themselves (status line, headers, a ``Content-Length``
+    body, which uvicorn always sends for these answers) at a fraction of that.  Each answer
+    is still read in full and its JSON decoded and checked by the caller."""
+
+    def __init__(self, host: str, port: int):
+        self.host, self.port = host, port
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            with contextlib.suppress(Exception):
+                await self.writer.wait_closed()
+        self.reader = self.writer = None
+
+    async def post(self, path: str, body: bytes, headers: dict[str, str]) -> tuple[int, dict[str, str], bytes]:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        head = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+        self.writer.write(f"POST {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\n{head}"
+                          f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n".encode("ascii") + body)
+        await self.writer.drain()
+        raw = await self.reader.readuntil(b"\r\n\r\n")
+        lines = raw.decode("latin-1").split("\r\n")
+        status = int(lines[0].split(" ", 2)[1])
+        fields = {}
+        for line in lines[1:]:
+            if line:
+                name, _, value = line.partition(":")
+                fields[name.strip().lower()] = value.strip()
+        if "content-length" not in fields:
+            raise ConnectionError(f"an answer without Content-Length: {lines[0]}")
+        payload = await self.reader.readexactly(int(fields["content-length"]))
+        if fields.get("connection", "").lower() == "close":
+            await self.close()
+        return status, fields, payload
+
+
 async def run_clients(args, base: str) -> dict:
     import httpx
 
@@ -104,55 +158,63 @@ async def run_clients(args, base: str) -> dict:
     transport_retries = 0
     deadline = time.monotonic() + args.time_limit
     rng = random.Random(0)
-    limits = httpx.Limits(max_connections=args.clients, max_keepalive_connections=args.clients)
+    url = urllib.parse.urlsplit(base)
+    host, port = url.hostname, url.port or 80
 
-    async def one(client: httpx.AsyncClient, key: str, body: dict) -> tuple[float, str | None]:
+    async def one(conn: Connection, key: str, body: bytes) -> tuple[float, str | None]:
         nonlocal transport_retries
-        t0 = time.perf_counter()
+        t0 = time.perf_counter()  # from sending the request to holding its whole answer, decoded
         for attempt in range(3):
             try:
-                r = await client.post(f"{base}/jobs", json=body, headers={**headers, "Idempotency-Key": key})
+                status, _fields, payload = await conn.post("/jobs", body, {**headers, "Idempotency-Key": key})
                 break
-            except httpx.TransportError as exc:
-                # a keep-alive connection the server closed as we sent: safe to resend, the
-                # Idempotency-Key makes it the same submission
+            except (OSError, asyncio.IncompleteReadError, ConnectionError, ValueError) as exc:
+                # a keep-alive connection the server closed as we sent: safe to resend on a new
+                # one, the Idempotency-Key makes it the same submission
+                await conn.close()
                 if attempt == 2:
                     errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
                     return time.perf_counter() - t0, None
                 transport_retries += 1
+        answer = json.loads(payload)
         dt = time.perf_counter() - t0
-        if r.status_code != 202:
-            errors[str(r.status_code)] = errors.get(str(r.status_code), 0) + 1
+        if status != 202:
+            errors[str(status)] = errors.get(str(status), 0) + 1
             return dt, None
-        return dt, r.json()["id"]
+        return dt, answer["id"]
 
-    async def client_loop(client: httpx.AsyncClient) -> None:
+    async def client_loop() -> None:
         nonlocal issued, mismatched
-        while time.monotonic() < deadline:
-            if issued >= args.requests:
-                return
-            index = issued
-            issued += 1
-            key = f"bench-{uuid.uuid4().hex}"
-            body = {"overrides": list(args.overrides) + [f"seed={index % args.distinct}"], "name": f"bench-{index}"}
-            dt, job_id = await one(client, key, body)
-            if job_id is None:
-                continue
-            first.append(dt)
-            by_key[key] = job_id
-            if rng.random() < args.retry_share:
-                dt2, again = await one(client, key, body)
-                if again is not None:
-                    retried.append(dt2)
-                    mismatched += again != job_id
+        conn = Connection(host, port)
+        try:
+            while time.monotonic() < deadline:
+                if issued >= args.requests:
+                    return
+                index = issued
+                issued += 1
+                key = f"bench-{uuid.uuid4().hex}"
+                body = json.dumps({"overrides": list(args.overrides) + [f"seed={index % args.distinct}"],
+                                   "name": f"bench-{index}"}).encode()
+                dt, job_id = await one(conn, key, body)
+                if job_id is None:
+                    continue
+                first.append(dt)
+                by_key[key] = job_id
+                if rng.random() < args.retry_share:
+                    dt2, again = await one(conn, key, body)
+                    if again is not None:
+                        retried.append(dt2)
+                        mismatched += again != job_id
+        finally:
+            await conn.close()
 
     t0 = time.perf_counter()
-    async with httpx.AsyncClient(timeout=args.time_limit + 60, limits=limits) as client:
-        await asyncio.gather(*(client_loop(client) for _ in range(args.clients)))
-        wall = time.perf_counter() - t0
-        # every accepted submission is one job: list them all back
-        listed: list[str] = []
-        offset = 0
+    await asyncio.gather(*(client_loop() for _ in range(args.clients)))
+    wall = time.perf_counter() - t0
+    # every accepted submission is one job: list them all back
+    listed: list[str] = []
+    offset = 0
+    async with httpx.AsyncClient(timeout=60) as client:
         while True:
             r = await client.get(f"{base}/jobs", params={"limit": 200, "offset": offset}, headers=headers)
             page = r.json()
