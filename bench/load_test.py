@@ -33,6 +33,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import os
 import random
 import shutil
 import statistics
@@ -79,6 +80,21 @@ def proc_cpu_seconds(pid: int) -> float:
     except OSError:
         return float("nan")
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def machine_cpu_seconds() -> tuple[float, float]:
+    """(busy, stolen) CPU seconds of the whole machine so far (Linux /proc/stat; nan when
+    unreadable): busy is user+nice+system+irq+softirq of every process, stolen what the
+    hypervisor gave to other guests while this one wanted to run."""
+    import os
+
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
+        return float("nan"), float("nan")
+    tick = os.sysconf("SC_CLK_TCK")
+    user, nice, system, _idle, _iowait, irq, softirq, steal = fields[:8]
+    return (user + nice + system + irq + softirq) / tick, steal / tick
 
 
 def start_server(args, tmp: Path):
@@ -309,8 +325,10 @@ def main() -> int:
         refusal = sweep_refusal(args, base, pid)
         before = proc_memory(pid) if pid else {}
         cpu0, own0 = (proc_cpu_seconds(pid) if pid else float("nan")), time.process_time()
+        machine0, span0 = machine_cpu_seconds(), time.perf_counter()
         res = asyncio.run(run_clients(args, base))
         cpu1, own1 = (proc_cpu_seconds(pid) if pid else float("nan")), time.process_time()
+        machine1, span1 = machine_cpu_seconds(), time.perf_counter()
         after = proc_memory(pid) if pid else {}
     finally:
         if proc is not None:
@@ -334,6 +352,10 @@ def main() -> int:
     if sent:
         print(f"  CPU per request      : API {(cpu1 - cpu0) / sent * 1000:.1f} ms, these clients "
               f"{(own1 - own0) / sent * 1000:.1f} ms ({sent} requests, retries included)")
+        others = (machine1[0] - machine0[0]) - (cpu1 - cpu0) - (own1 - own0)
+        print(f"  machine CPU          : API {cpu1 - cpu0:.2f} s, these clients {own1 - own0:.2f} s, every other "
+              f"process {max(others, 0.0):.2f} s, stolen by the hypervisor {machine1[1] - machine0[1]:.2f} s, "
+              f"in {span1 - span0:.1f} s (the load and listing the jobs back) on {os.cpu_count()} cores")
     if retried:
         print(f"  retry (same key)     : {len(retried)} retries, p50 {percentile(retried, 50) * 1000:.0f} ms, "
               f"p99 {percentile(retried, 99) * 1000:.0f} ms, returned a different job: {res['mismatched']}")
