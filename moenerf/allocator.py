@@ -5,9 +5,9 @@ block of more than 32 MiB (less before its threshold adapts) with a fresh ``mmap
 unmaps it when it is freed, so each large tensor of a training step -- a batch's
 activations, its gradients, the gathers of a grid -- is new memory whose pages fault in
 one at a time, zeroed by the kernel, on every step.  On the 2-core machines this project is
-measured on that cost is of the order of the arithmetic filling the tensor: the families'
-training throughput rose by 1.3-2.3x with large blocks kept on the heap
-(``bench/bench_families.py --allocator``; figures in docs/core.md).
+measured on that cost is of the order of the arithmetic filling the tensor: with large
+blocks kept on the heap the families' training throughput rose by 1.05-1.5x in side-by-side
+runs (``bench/bench_families.py --allocator``; figures in docs/core.md).
 
 :func:`keep_heap` tells glibc (``mallopt``) to serve every block from its heap and to keep
 freed memory up to ``trim_bytes`` instead of returning it to the kernel, so the next step's
@@ -33,7 +33,7 @@ _M_MMAP_MAX = -4
 DEFAULT_TRIM_BYTES = 2**31 - 1  # mallopt takes a C int: 2 GiB is its largest
 ENV = "MOENERF_MALLOC"
 
-_state: dict[str, object] = {"applied": None}
+_applied: str | None = None  # what keep_heap set in this process: "heap" or "unsupported"
 
 
 def _libc():
@@ -51,23 +51,20 @@ def keep_heap(trim_bytes: int = DEFAULT_TRIM_BYTES) -> str:
 
     Returns what the process's allocator now is: ``"heap"`` (set now or earlier),
     ``"system"`` (``MOENERF_MALLOC=system``) or ``"unsupported"`` (not glibc)."""
+    global _applied
     choice = os.environ.get(ENV, "heap").strip().lower()
     if choice not in ("heap", "system"):
         raise ValueError(f"{ENV} must be 'heap' or 'system', got {choice!r}")
     if choice == "system":
         return "system"
-    if _state["applied"] is not None:
-        return str(_state["applied"])
-    libc = _libc()
-    if libc is None:
-        _state["applied"] = "unsupported"
-        return "unsupported"
-    trim = max(0, min(int(trim_bytes), 2**31 - 1))
-    ok = libc.mallopt(_M_MMAP_MAX, 0) == 1 and libc.mallopt(_M_TRIM_THRESHOLD, trim) == 1
-    _state["applied"] = "heap" if ok else "unsupported"
-    return str(_state["applied"])
+    if _applied is None:
+        libc = _libc()
+        trim = max(0, min(int(trim_bytes), DEFAULT_TRIM_BYTES))
+        ok = libc is not None and libc.mallopt(_M_MMAP_MAX, 0) == 1 and libc.mallopt(_M_TRIM_THRESHOLD, trim) == 1
+        _applied = "heap" if ok else "unsupported"
+    return _applied
 
 
 def current() -> str:
     """What :func:`keep_heap` set in this process: ``heap``, ``unsupported`` or ``system`` (untouched)."""
-    return str(_state["applied"] or "system")
+    return _applied or "system"

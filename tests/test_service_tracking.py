@@ -103,9 +103,9 @@ def test_sweep_jobs_nest_under_one_sweep_run_and_every_run_ends_with_its_job(tmp
     assert store.unclosed_runs() == []
 
     job = store.get_job(a)
-    assert ui_link(settings, job.mlflow_experiment_id, job.mlflow_parent_run_id) == (
+    assert ui_link(settings.ui_url, job.mlflow_experiment_id, job.mlflow_parent_run_id) == (
         f"http://ui:5000/#/experiments/{job.mlflow_experiment_id}/runs/{job.mlflow_parent_run_id}")
-    assert ui_link(Settings(state_dir=tmp_path / "other"), "1", "r") is None  # a SQLite store has no UI
+    assert ui_link(Settings(state_dir=tmp_path / "other").ui_url, "1", "r") is None  # a SQLite store has no UI
 
 
 def test_results_table_prefers_the_report_rows(tmp_path):

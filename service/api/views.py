@@ -38,10 +38,8 @@ def _links(job: Job) -> dict[str, str]:
     return {"self": f"/jobs/{job.id}", "log": f"/jobs/{job.id}/log", "cancel": f"/jobs/{job.id}/cancel"}
 
 
-def ui_link(settings: Settings | None, experiment_id: str | None, run_id: str | None, base: str | None = None) -> str | None:
-    """The MLflow UI's page of a run; ``base``: ``settings.ui_url`` when the caller has it."""
-    if base is None and settings is not None:
-        base = settings.ui_url
+def ui_link(base: str | None, experiment_id: str | None, run_id: str | None) -> str | None:
+    """The MLflow UI's page of a run; ``base``: ``Settings.ui_url`` (None: the store has no UI)."""
     if not (base and experiment_id and run_id):
         return None
     return f"{base}/#/experiments/{experiment_id}/runs/{run_id}"
@@ -79,14 +77,14 @@ def job_out(request: Request, job: Job) -> JobOut:
         stages.append(StageOut(
             name=st.name, kind=st.kind, key=st.key, state=st.state, attempts=st.attempts, deps=list(st.deps),
             started_at=st.started_at, finished_at=st.finished_at, seconds=_seconds(st.started_at, st.finished_at),
-            mlflow_run_id=st.mlflow_run_id, mlflow_url=ui_link(None, exp, st.mlflow_run_id, base),
+            mlflow_run_id=st.mlflow_run_id, mlflow_url=ui_link(base, exp, st.mlflow_run_id),
             cached=out.get("cached"), training=out.get("training") if isinstance(out.get("training"), dict) else None,
             progress=_stage_progress(live), error=st.error,
         ))
     uri = shown_uri(settings, settings.tracking_uri)
     hint = None if base else (f"mlflow ui --backend-store-uri {uri}" if uri.startswith("sqlite:") else None)
     mlflow = MlflowOut(tracking_uri=uri, experiment_id=exp, parent_run_id=job.mlflow_parent_run_id,
-                       parent_url=ui_link(None, exp, job.mlflow_parent_run_id, base), ui_hint=hint)
+                       parent_url=ui_link(base, exp, job.mlflow_parent_run_id), ui_hint=hint)
     links = _links(job)
     if mlflow.parent_url:
         links["mlflow"] = mlflow.parent_url
