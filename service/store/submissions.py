@@ -18,14 +18,29 @@ from service.store.models import TERMINAL, IdempotencyKey, Job, JobState, Stage,
 from service.store.values import Conflict, IdempotencyConflict, NewJob, NotFound, Submission
 
 
-def _record(model: type, row: dict[str, Any], **extra: Any) -> SimpleNamespace:
+class _Record(SimpleNamespace):
+    """A plain record whose JSON columns given only as text are decoded when first read."""
+
+    def __getattr__(self, name: str) -> Any:
+        texts = self.__dict__.get("_texts") or {}
+        if name not in texts:
+            raise AttributeError(name)
+        value = json.loads(texts[name])
+        setattr(self, name, value)
+        return value
+
+
+def _record(model: type, row: dict[str, Any], texts: dict[str, str] | None = None, **extra: Any) -> SimpleNamespace:
     """A just-inserted row as a plain object with every column attribute of ``model`` (None
     where the row sets none, as the database stores it): what the views read, without the
-    ORM's per-attribute instrumentation (an ORM instance per stage cost more than the insert)."""
+    ORM's per-attribute instrumentation (an ORM instance per stage cost more than the insert).
+    ``texts``: JSON columns the row holds as text only (None in ``row``), decoded on first read."""
     names = _COLUMNS.get(model)
     if names is None:
         names = _COLUMNS[model] = tuple(attr.key for attr in model.__mapper__.column_attrs)
-    return SimpleNamespace(**{name: row.get(name) for name in names}, **extra)
+    if not texts:
+        return SimpleNamespace(**{name: row.get(name) for name in names}, **extra)
+    return _Record(**{name: row.get(name) for name in names if name not in texts}, **extra, _texts=texts)
 
 
 _COLUMNS: dict[type, tuple[str, ...]] = {}
@@ -102,18 +117,22 @@ class SubmissionsMixin(StoreBase):
         job_rows: list[dict[str, Any]] = []
         stage_rows: list[dict[str, Any]] = []
         per_job: list[list[dict[str, Any]]] = []
+        inserts = self._inserts()
+        # a config or spec given as text only stays text where the insert writes text as it is
+        text_config, text_spec = inserts["job"].takes_text, inserts["stage"].takes_text
         for index, (job_id, new) in enumerate(zip(job_ids, jobs)):
             job_rows.append({
                 "id": job_id, "owner_hash": owner_hash, "owner_name": owner_name, "name": new.name,
                 "sweep_id": sweep_id, "sweep_index": index if sweep_id else None, "state": JobState.queued.value,
-                "request": new.request, "overrides": list(new.overrides), "config": new.config,
+                "request": new.request, "overrides": list(new.overrides),
+                "config": new.config if new.config is not None or text_config else new.config_value(),
                 "plan_meta": new.plan_meta, "round": 0, "created_at": now,
             })
             per_job.append([{"job_id": job_id, "position": i, "name": st.name, "kind": st.kind, "key": st.key,
-                             "deps": list(st.deps), "spec": st.spec, "state": StageState.pending.value, "attempts": 0}
+                             "deps": list(st.deps), "spec": st.spec if st.spec is not None or text_spec else st.spec_value(),
+                             "state": StageState.pending.value, "attempts": 0}
                             for i, st in enumerate(new.stages)])
             stage_rows += per_job[-1]
-        inserts = self._inserts()
         try:
             with self.writing() as s:
                 if idempotency_key:  # first: a used key fails before the big rows are written
@@ -134,7 +153,10 @@ class SubmissionsMixin(StoreBase):
                 if existing is not None:
                     return existing
             raise
-        records = [_record(Job, row, stages=[_record(Stage, st) for st in stages]) for row, stages in zip(job_rows, per_job)]
+        records = [_record(Job, row, {"config": new.config_json} if row["config"] is None and new.config_json else None,
+                           stages=[_record(Stage, st, {"spec": spec.spec_json} if st["spec"] is None and spec.spec_json else None)
+                                   for st, spec in zip(stages, new.stages)])
+                   for row, stages, new in zip(job_rows, per_job, jobs)]
         return Submission(created=True, job_ids=job_ids, sweep_id=sweep_id, jobs=records)
 
     def _inserts(self) -> dict[str, _Insert]:

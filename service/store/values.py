@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -11,20 +12,27 @@ class NewStage:
     kind: str
     key: str
     deps: list[str]
-    spec: dict[str, Any]
+    # None when only ``spec_json`` came (a plan from the plan server): decoded where needed
+    spec: dict[str, Any] | None
     # ``json.dumps(spec)`` when the planner has it already (its cache holds it): the store
     # writes it instead of serialising ``spec`` again; it must be exactly that text
     spec_json: str | None = field(default=None, repr=False, compare=False)
+
+    def spec_value(self) -> dict[str, Any]:
+        return self.spec if self.spec is not None else json.loads(self.spec_json)
 
 @dataclass
 class NewJob:
     request: dict[str, Any]
     overrides: list[str]
-    config: dict[str, Any]
+    config: dict[str, Any] | None  # None when only ``config_json`` came, as NewStage.spec
     stages: list[NewStage]
     name: str | None = None
     plan_meta: dict[str, Any] = field(default_factory=dict)
     config_json: str | None = field(default=None, repr=False, compare=False)  # json.dumps(config), as spec_json
+
+    def config_value(self) -> dict[str, Any]:
+        return self.config if self.config is not None else json.loads(self.config_json)
 
 @dataclass
 class Submission:
