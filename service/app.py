@@ -56,6 +56,16 @@ class Runner:
             self.executor.wake()  # its next pass ends the job's MLflow runs
 
 
+def make_planner(settings: Settings) -> Planner:
+    """The plan server's client when settings ask for it (service.plan_process), else the
+    planner in this process."""
+    if settings.plans_in_own_process:
+        from service.plan_process import RemotePlanner
+
+        return RemotePlanner(settings)
+    return Planner(settings)
+
+
 def create_app(
     settings: Settings | None = None,
     *,
@@ -79,7 +89,7 @@ def create_app(
         app.state.settings = settings
         app.state.store = store
         app.state.tokens = TokenRegistry(pairs or [local_token(settings.state_dir)])
-        app.state.planner = planner or Planner(settings)
+        app.state.planner = planner or make_planner(settings)
         app.state.submit_limiter = submit_limiter(settings.db_url)
         threading.Thread(target=app.state.planner.prewarm, name="moenerf-prewarm", daemon=True).start()
         loop = executor = None
@@ -107,6 +117,7 @@ def create_app(
                 loop.stop()
             if executor is not None:
                 executor.stop()
+            app.state.planner.close()
             store.dispose()
 
     app = FastAPI(

@@ -278,6 +278,19 @@ class Planner:
         reject_sweep_syntax(overrides)
         return self.plan(overrides, body, body.get("name"), shown)
 
+    # what the API's routes call: ``prefetch`` as a request arrives, ``resolve`` in its turn
+    # (service.plan_process.RemotePlanner plans in a process of its own between the two)
+    def prefetch(self, method: str, body: dict[str, Any]) -> Any:
+        """Nothing to send ahead: this planner plans in the caller's thread, in ``resolve``."""
+        return None
+
+    def resolve(self, method: str, body: dict[str, Any], ticket: Any) -> list[NewJob]:
+        """The jobs of ``body``: ``plan_job`` (one) or ``plan_sweep`` (``method``)."""
+        return self.plan_sweep(body) if method == "plan_sweep" else [self.plan_job(body)]
+
+    def close(self) -> None:
+        """Nothing to stop."""
+
     def plan_sweep(self, body: dict[str, Any]) -> list[NewJob]:
         """One job per point of the grid (and of any Hydra sweep syntax in ``overrides``)."""
         from pipelines.config import ConfigValidationError, expand_sweep

@@ -74,6 +74,8 @@ class Settings(BaseSettings):
     stage_runner: str | None = Field(None, description="module:function replacing pipelines.stages.run_stage (tests)")
     dispatch_poll_seconds: float = Field(5.0, gt=0, description="period of the API's undispatched-job sweep")
     max_sweep_jobs: int = Field(64, ge=1)
+    plan_process: bool | None = Field(None, description="plan submissions in a process of their own "
+                                      "(service.plan_process); unset: when the API may use 2 cores or more")
     torch_threads: int | None = Field(None, ge=1,
                                       description="torch.set_num_threads in each stage task; unset: the cores / the concurrency")
 
@@ -95,6 +97,11 @@ class Settings(BaseSettings):
     def stage_threads(self) -> int:
         """Torch threads of each stage: ``torch_threads``, or the cores shared among the stages."""
         return int(self.torch_threads or max(1, usable_cores() // self.stage_concurrency))
+
+    @property
+    def plans_in_own_process(self) -> bool:
+        """``plan_process``, or (unset) whether a second core is there to plan on."""
+        return self.plan_process if self.plan_process is not None else usable_cores() >= 2
 
     @property
     def db_url(self) -> str:

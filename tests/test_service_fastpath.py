@@ -141,7 +141,9 @@ def _settings(tmp_path):
 
 @pytest.fixture
 def app(tmp_path):
-    return create_app(_settings(tmp_path), embedded_worker=False)
+    # the planner in this process, whose caches these tests read (the plan server gives the same
+    # plans: test_service_plan_process.py)
+    return create_app(_settings(tmp_path).model_copy(update={"plan_process": False}), embedded_worker=False)
 
 
 def test_a_new_jobs_answer_is_the_job_as_read_back(tmp_path):

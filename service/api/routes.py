@@ -95,21 +95,31 @@ async def _in_submit_queue(request: Request, fn, *args: Any) -> Any:
     return await anyio.to_thread.run_sync(functools.partial(fn, *args), limiter=request.app.state.submit_limiter)
 
 
-def _submit(request: Request, response: Response, caller: Principal, kind: str, data: dict[str, Any],
-            key: str | None, plan) -> Any:
-    """Shared by jobs and sweeps: replay an idempotent retry, else plan (422 on a bad
-    request) and store atomically; the runner is told about new work."""
-    ctx = request.app.state
+def _checked(request: Request, method: str, data: dict[str, Any]) -> Any:
+    """On the event loop, as the request arrives: the body's depth and strings first
+    (everything after may recurse or store them), then the plan is sent ahead to the plan
+    server (``Planner.prefetch``; None in process), so it is ready, or nearly, when the
+    submission reaches the head of the store's queue.  An idempotent retry's plan is sent
+    too and not used: the server has cores to spare, this queue has not."""
     try:
-        check_body(data)  # depth and strings first: everything after may recurse or store them
+        check_body(data)
     except RequestInvalid as exc:
         raise _invalid(exc) from None
+    return request.app.state.planner.prefetch(method, data)
+
+
+def _submit(request: Request, response: Response, caller: Principal, kind: str, data: dict[str, Any],
+            key: str | None, ticket: Any) -> Any:
+    """Shared by jobs and sweeps (``data`` checked by :func:`_checked`): replay an idempotent
+    retry, else take the plan (422 on a bad request) and store atomically; the runner is
+    told about new work."""
+    ctx = request.app.state
     fp = fingerprint(kind, data)
     try:
         replay = ctx.store.replay(caller.owner_hash, key, fp) if key else None
         if replay is None:
             try:
-                jobs = plan(data)
+                jobs = ctx.planner.resolve("plan_sweep" if kind == "sweep" else "plan_job", data, ticket)
             except RequestInvalid as exc:
                 raise _invalid(exc) from None
             replay = ctx.store.submit(owner_hash=caller.owner_hash, owner_name=caller.name, jobs=jobs,
@@ -142,12 +152,14 @@ async def submit_job(
     header, a retry returns the job the first request created (same key, same body), and a
     different body under a used key is a 422."""
     key = _idempotency_key(idempotency_key)
-    return await _in_submit_queue(request, _submit_job, request, response, caller, body.model_dump(exclude_none=True), key)
+    data = body.model_dump(exclude_none=True)
+    ticket = _checked(request, "plan_job", data)
+    return await _in_submit_queue(request, _submit_job, request, response, caller, data, key, ticket)
 
 
-def _submit_job(request: Request, response: Response, caller: Principal, data: dict[str, Any], key: str | None) -> Response:
-    planner = request.app.state.planner
-    replay = _submit(request, response, caller, "job", data, key, lambda data: [planner.plan_job(data)])
+def _submit_job(request: Request, response: Response, caller: Principal, data: dict[str, Any], key: str | None,
+                ticket: Any) -> Response:
+    replay = _submit(request, response, caller, "job", data, key, ticket)
     # a new job's records came back from the insert; a replayed one is read (as plain records too)
     job = replay.jobs[0] if replay.jobs else request.app.state.store.get_job_record(replay.job_ids[0], caller.owner_hash)
     response.headers["Location"] = f"/jobs/{job.id}"
@@ -228,12 +240,14 @@ async def submit_sweep(
     """Its size is checked first (at most ``MOENERF_MAX_SWEEP_JOBS`` points), then every point
     is validated before anything is stored: one bad point rejects the sweep."""
     key = _idempotency_key(idempotency_key)
-    return await _in_submit_queue(request, _submit_sweep, request, response, caller, body.model_dump(exclude_none=True), key)
+    data = body.model_dump(exclude_none=True)
+    ticket = _checked(request, "plan_sweep", data)
+    return await _in_submit_queue(request, _submit_sweep, request, response, caller, data, key, ticket)
 
 
 def _submit_sweep(request: Request, response: Response, caller: Principal, data: dict[str, Any],
-                  key: str | None) -> Response:
-    replay = _submit(request, response, caller, "sweep", data, key, request.app.state.planner.plan_sweep)
+                  key: str | None, ticket: Any) -> Response:
+    replay = _submit(request, response, caller, "sweep", data, key, ticket)
     response.headers["Location"] = f"/sweeps/{replay.sweep_id}"
     return _answer(sweep_out(request.app.state.store.get_sweep(replay.sweep_id, caller.owner_hash)), response,
                    status.HTTP_202_ACCEPTED)
