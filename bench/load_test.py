@@ -21,6 +21,7 @@ its peak VmHWM from /proc).
     python bench/load_test.py                       # 50 clients, 300 submissions, real Hydra planner
     python bench/load_test.py --planner fake        # the service alone, no Hydra composition
     python bench/load_test.py --distinct 300        # every submission a new config (cold composes)
+    python bench/load_test.py --plan-process on off on off   # the plan server against none, alternated
     python bench/load_test.py --redis redis://127.0.0.1:6379/15 --database-url postgresql+psycopg://...
 
 ``--distinct`` configs are cycled through (``seed=i``; default: all distinct): the API memoises composed configs,
@@ -107,6 +108,8 @@ def start_server(args, tmp: Path):
         "MOENERF_EMBEDDED_WORKER": "false",
         "MOENERF_TRACKING_ENABLED": "false",
     }
+    if args.plan_process_now != "auto":
+        env["MOENERF_PLAN_PROCESS"] = "true" if args.plan_process_now == "on" else "false"
     if args.redis:
         env["MOENERF_BROKER_URL"] = args.redis
         env["MOENERF_RESULT_BACKEND"] = args.redis
@@ -287,6 +290,35 @@ def sweep_refusal(args, base: str, pid: int | None, repeats: int = 5) -> dict:
     return {"times": times, "codes": codes, "before": before, "after": after}
 
 
+def children_of(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (Linux /proc): the API's plan server."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def plan_server_of(pid: int | None, timeout: float = 30.0) -> int | None:
+    """The pid of the API's plan server (service.plan_process), if it runs one."""
+    if pid is None:
+        return None
+    deadline = time.monotonic() + timeout
+    while True:
+        for child in children_of(pid):
+            with contextlib.suppress(OSError):
+                if b"service.plan_process" in Path(f"/proc/{child}/cmdline").read_bytes():
+                    return child
+        if time.monotonic() > deadline:
+            return None
+        time.sleep(0.1)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--clients", type=int, default=50)
@@ -301,6 +333,9 @@ def main() -> int:
     p.add_argument("--token", default=TOKEN)
     p.add_argument("--redis", help="broker+results URL for the started API (default: embedded SQLite broker)")
     p.add_argument("--database-url", help="job store of the started API (default: SQLite)")
+    p.add_argument("--plan-process", nargs="+", choices=["auto", "on", "off"], default=["auto"],
+                   help="MOENERF_PLAN_PROCESS of the started API (auto: unset, the API decides from its cores); "
+                        "several values: one run each, in that order, in this invocation (e.g. on off on off)")
     # not dependencies: on the shared 2-core machine neither changed the API's CPU per request
     # beyond the run-to-run spread (8.3-11.2 ms, docs/service.md "Load"); pip install them to try
     p.add_argument("--http", choices=["auto", "h11", "httptools"], default="auto",
@@ -312,7 +347,19 @@ def main() -> int:
         args.distinct = args.requests
     if args.overrides is None:
         args.overrides = ["experiment=tiny"] if args.planner == "real" else []
+    if args.url and len(args.plan_process) > 1:
+        p.error("--plan-process takes one value with --url (the running API's setting is its own)")
+    status = 0
+    for index, mode in enumerate(args.plan_process):
+        if index:
+            print()
+        status |= run_once(args, mode)
+    return status
 
+
+def run_once(args, plan_process: str) -> int:
+    """One API (unless ``--url``), its warm-up, the load and the report."""
+    args.plan_process_now = plan_process
     tmp = Path(tempfile.mkdtemp(prefix="moenerf-load-"))
     proc = None
     try:
@@ -322,14 +369,18 @@ def main() -> int:
             proc, base = start_server(args, tmp)
             pid = proc.pid
         warm, warm_ids = warm_up(args, base)
+        planner_pid = plan_server_of(pid, timeout=0.0 if plan_process == "off" else 30.0)
         refusal = sweep_refusal(args, base, pid)
         before = proc_memory(pid) if pid else {}
         cpu0, own0 = (proc_cpu_seconds(pid) if pid else float("nan")), time.process_time()
+        plan0 = proc_cpu_seconds(planner_pid) if planner_pid else 0.0
         machine0, span0 = machine_cpu_seconds(), time.perf_counter()
         res = asyncio.run(run_clients(args, base))
         cpu1, own1 = (proc_cpu_seconds(pid) if pid else float("nan")), time.process_time()
+        plan1 = proc_cpu_seconds(planner_pid) if planner_pid else 0.0
         machine1, span1 = machine_cpu_seconds(), time.perf_counter()
         after = proc_memory(pid) if pid else {}
+        planner_memory = proc_memory(planner_pid) if planner_pid else {}
     finally:
         if proc is not None:
             proc.stop()
@@ -341,19 +392,23 @@ def main() -> int:
     unique_ids = set(ids)
     exactly_one = (len(unique_ids) == len(ids) and res["mismatched"] == 0
                    and (args.url is not None or sorted(res["listed"]) == sorted(unique_ids)))
+    shown_mode = "the running API's" if args.url else plan_process
     print(f"load test: {args.clients} concurrent clients, planner={args.planner}, {args.distinct} distinct configs, "
           f"broker={'redis' if args.redis else 'none (embedded mode)'}, store={'postgresql' if args.database_url else 'sqlite'}, "
-          f"uvicorn --http {args.http} --loop {args.loop}")
+          f"uvicorn --http {args.http} --loop {args.loop}, plan process {shown_mode} "
+          f"({'running' if planner_pid else 'none'})")
     print(f"  submissions accepted : {len(first)} in {res['wall']:.1f} s ({len(first) / res['wall']:.1f}/s), "
           f"errors: {res['errors'] or 'none'}; resent after a dropped connection: {res['transport_retries']}")
     print(f"  submit latency       : p50 {percentile(first, 50) * 1000:.0f} ms, p99 {percentile(first, 99) * 1000:.0f} ms, "
           f"max {max(first, default=float('nan')) * 1000:.0f} ms, mean {statistics.fmean(first) * 1000 if first else float('nan'):.0f} ms")
     sent = len(first) + len(retried)
     if sent:
-        print(f"  CPU per request      : API {(cpu1 - cpu0) / sent * 1000:.1f} ms, these clients "
+        planned = f" + its plan server {(plan1 - plan0) / sent * 1000:.1f} ms" if planner_pid else ""
+        print(f"  CPU per request      : API {(cpu1 - cpu0) / sent * 1000:.1f} ms{planned}, these clients "
               f"{(own1 - own0) / sent * 1000:.1f} ms ({sent} requests, retries included)")
-        others = (machine1[0] - machine0[0]) - (cpu1 - cpu0) - (own1 - own0)
-        print(f"  machine CPU          : API {cpu1 - cpu0:.2f} s, these clients {own1 - own0:.2f} s, every other "
+        others = (machine1[0] - machine0[0]) - (cpu1 - cpu0) - (plan1 - plan0) - (own1 - own0)
+        planned = f", its plan server {plan1 - plan0:.2f} s" if planner_pid else ""
+        print(f"  machine CPU          : API {cpu1 - cpu0:.2f} s{planned}, these clients {own1 - own0:.2f} s, every other "
               f"process {max(others, 0.0):.2f} s, stolen by the hypervisor {machine1[1] - machine0[1]:.2f} s, "
               f"in {span1 - span0:.1f} s (the load and listing the jobs back) on {os.cpu_count()} cores")
     if retried:
@@ -368,8 +423,10 @@ def main() -> int:
           f"({len(times)} tries); API RSS {refusal['before'].get('VmRSS', float('nan')):.1f} -> "
           f"{refusal['after'].get('VmRSS', float('nan')):.1f} MiB")
     if after:
+        planned = (f"; its plan server {planner_memory.get('VmRSS', float('nan')):.0f} MiB "
+                   f"(peak {planner_memory.get('VmHWM', float('nan')):.0f} MiB)") if planner_memory else ""
         print(f"  API resident memory  : {after.get('VmRSS', float('nan')):.0f} MiB after the load "
-              f"(peak {after.get('VmHWM', float('nan')):.0f} MiB; {before.get('VmRSS', float('nan')):.0f} MiB before)")
+              f"(peak {after.get('VmHWM', float('nan')):.0f} MiB; {before.get('VmRSS', float('nan')):.0f} MiB before){planned}")
     return 0 if exactly_one and not res["errors"] else 1
 
 

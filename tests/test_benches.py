@@ -76,3 +76,19 @@ def test_the_compile_bench_prints_the_compiled_to_eager_ratio_or_why_not():
         assert float(cells[names.index("max |rgb diff|")]) < 1e-4  # the same function, to float32 rounding
     else:
         assert "compile failed" in row
+
+
+@pytest.mark.slow  # two APIs started, each planning its warm-up presets: ~20 s
+def test_the_load_test_runs_with_and_without_the_plan_server():
+    out = subprocess.run(
+        [sys.executable, "bench/load_test.py", "--clients", "4", "--requests", "12", "--plan-process", "on", "off"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    runs = out.stdout.split("load test:")[1:]
+    assert len(runs) == 2
+    assert "plan process on (running)" in runs[0] and "+ its plan server" in runs[0]
+    assert "plan process off (none)" in runs[1] and "plan server" not in runs[1].split("plan process off (none)")[1]
+    for run in runs:
+        assert "each submission created exactly one job: yes" in run
+        assert "submissions accepted : 12 in" in run and "errors: none" in run
