@@ -38,6 +38,26 @@ def test_mlp_matches_the_plain_stack_outputs_and_gradients(dtype, widths, extra)
         torch.testing.assert_close(m(x, *blocks), ref, **tol)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("widths,extra", [([39, 64, 64, 3], [27]), ([13, 16, 3], []), ([150, 24, 24, 3], [15])])
+def test_mlp_on_batches_that_take_the_padded_gemm_layouts(dtype, widths, extra):
+    # enough rows for the layouts chosen for the BLAS (weight gradients as (a^T g)^T, input
+    # gradients over the next multiple of 8 columns of W, or of W padded with zeros)
+    torch.manual_seed(3)
+    m = MLP(widths).to(dtype)
+    tol = F64 if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)  # sums of 300 products
+    x = torch.randn(300, widths[0] - sum(extra), dtype=dtype, requires_grad=True)
+    blocks = [torch.randn(300, e, dtype=dtype) for e in extra]
+    out, ref = m(x, *blocks), plain_mlp(m, torch.cat([x, *blocks], dim=1))
+    torch.testing.assert_close(out, ref, **tol)
+    g = torch.randn_like(out)
+    params = [x, *m.parameters()]
+    grads, ref_grads = torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)
+    for a, b in zip(grads, ref_grads):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, **tol)
+
+
 def test_mlp_gradients_in_parameters_only_and_input_only():
     torch.manual_seed(1)
     m = MLP([6, 9, 9, 2]).double()
@@ -83,3 +103,4 @@ def test_positional_encoding_matches_the_concatenation_and_its_gradient(num_freq
         torch.testing.assert_close(positional_encoding(x, num_freqs), ref)
     xd = torch.randn(6, 3, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda t: positional_encoding(t, num_freqs), (xd,))
+

@@ -275,7 +275,7 @@ class _MLPFunction(torch.autograd.Function):
         for i in reversed(range(1, n)):
             a, w = acts[i - 1], weights[i]
             if needs[2 * i]:
-                grads[2 * i] = g.t().mm(a)
+                grads[2 * i] = _weight_grad(g, a)
             if needs[2 * i + 1]:
                 grads[2 * i + 1] = g.sum(0)
             spare = acts[i] if i < n - 1 and acts[i].shape == a.shape else None  # used already
@@ -283,12 +283,40 @@ class _MLPFunction(torch.autograd.Function):
             torch.ops.aten.threshold_backward.grad_input(g, a, 0, grad_input=g)
         w0, col = weights[0], x.shape[1]
         if needs[0]:
-            blocks = [g.t().mm(x)] + [g.t().mm(e) for e in extra]
+            blocks = [_weight_grad(g, x)] + [_weight_grad(g, e) for e in extra]
             grads[0] = torch.cat(blocks, dim=1) if extra else blocks[0]
         if needs[1]:
             grads[1] = g.sum(0)
-        grad_x = g.mm(w0[:, :col]) if ctx.needs_input_grad[0] else None
+        grad_x = _padded_mm(g, w0, col) if ctx.needs_input_grad[0] else None
         return (grad_x, None, *([None] * ne), *grads)
+
+
+# The CPU BLAS (MKL's sgemm, measured on x86-64 with AVX2) runs a [P, K] x [K, N] product with
+# many rows P at about half speed when N is not a multiple of 8: [262k, 128] x [128, 135] took
+# 214 ms against 129 ms for N = 136, and a weight gradient [128, P] x [P, 135] 149 ms against
+# 128 ms for its transpose [135, P] x [P, 128].  The two helpers below pick the layout whose
+# output width is a multiple of 8 (same products, same sums; only the blocking differs).
+_GEMM_WIDTH = 8
+
+
+def _weight_grad(g: Tensor, a: Tensor) -> Tensor:
+    """g^T a ([out, in]) for g [P, out] and a [P, in]: computed as (a^T g)^T when only the
+    layer's output width is a multiple of 8 (the thin-output products run at half speed)."""
+    if g.shape[1] % _GEMM_WIDTH == 0 and a.shape[1] % _GEMM_WIDTH != 0:
+        return a.t().mm(g).t().contiguous()
+    return g.t().mm(a)
+
+
+def _padded_mm(g: Tensor, w: Tensor, cols: int) -> Tensor:
+    """g @ w[:, :cols] for g [P, out] and w [out, in]: where cols is not a multiple of 8, the
+    product runs over the next multiple of 8 columns (of w where it has them, else w padded
+    with zero columns) and the result is its [P, cols] view (a strided view, not a copy)."""
+    wide = -(-cols // _GEMM_WIDTH) * _GEMM_WIDTH
+    if wide == cols or g.shape[0] < 4 * wide:
+        return g.mm(w[:, :cols])
+    if wide <= w.shape[1]:
+        return g.mm(w[:, :wide])[:, :cols]
+    return g.mm(F.pad(w[:, :cols], (0, wide - cols)))[:, :cols]
 
 
 # ---- spherical harmonics (Instant-NGP's view encoding) -------------------------------------------
