@@ -104,3 +104,13 @@ def test_positional_encoding_matches_the_concatenation_and_its_gradient(num_freq
     xd = torch.randn(6, 3, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda t: positional_encoding(t, num_freqs), (xd,))
 
+
+def test_positional_encoding_double_angle_error_stays_small_at_high_frequencies():
+    # three of every four octaves come from double-angle recurrences, whose float32 error grows
+    # ~2.5x per octave from ~1.6e-7 (measured max over this range: ~1.2e-6); the direct sin/cos
+    # every fourth octave bounds it: 5e-6 absolute against float64 leaves a 4x margin for
+    # another libm, and no entry of the encoding is off by more
+    x = torch.linspace(-4.0, 4.0, 30000).reshape(-1, 3)
+    for num_freqs in (4, 8):
+        out = positional_encoding(x, num_freqs)
+        torch.testing.assert_close(out.double(), reference_pe(x.double(), num_freqs), rtol=0.0, atol=5e-6)

@@ -27,16 +27,33 @@ def positional_encoding(x: Tensor, num_freqs: int) -> Tensor:
 
 
 def _positional_encoding_2d(x: Tensor, num_freqs: int) -> Tensor:
+    """The [x, sin, cos] blocks of a [P, D] input.  sin and cos are evaluated at every fourth
+    octave only (2^0, 2^4, ...); the octaves between come from the double-angle recurrences
+    sin 2a = 2 sin a cos a and cos 2a = 1 - 2 sin^2 a, exact in real arithmetic.  In float32
+    their absolute error grows about 2.5-fold per octave: 1.6e-7 at 2^1 and 1.1e-6 at 2^3 over
+    |x| <= 4, against 4e-8 for sin and cos evaluated directly (tests/test_fused_layers.py).
+    Each frequency is computed contiguous and copied once into its strided column: elementwise
+    ops on the strided columns of the output (inner stride ``num_freqs``) do not vectorise,
+    copies do."""
     p, dim = x.shape
     span = dim * num_freqs
     out = x.new_empty(p, dim * (1 + 2 * num_freqs))
     out[:, :dim] = x
-    sin, cos = out[:, dim : dim + span], out[:, dim + span :]
-    freqs = 2.0 ** torch.arange(num_freqs, dtype=x.dtype, device=x.device)
-    torch.mul(x[:, :, None], freqs, out=sin.view(p, dim, num_freqs))  # the scaled inputs, for now
-    torch.cos(sin, out=cos)
-    sin.sin_()
+    sin = out[:, dim : dim + span].view(p, dim, num_freqs)
+    cos = out[:, dim + span :].view(p, dim, num_freqs)
+    one = x.new_ones(())
+    for l in range(num_freqs):
+        if l % _PE_RESTART == 0:  # evaluated directly: the recurrence's error starts over
+            scaled = x * 2.0**l if l else x
+            s, c = torch.sin(scaled), torch.cos(scaled)
+        else:
+            s, c = torch.mul(s, c).mul_(2.0), torch.addcmul(one, s, s, value=-2.0)
+        sin[:, :, l] = s
+        cos[:, :, l] = c
     return out
+
+
+_PE_RESTART = 4  # octaves per direct sin/cos evaluation in _positional_encoding_2d
 
 
 class _PositionalEncoding(torch.autograd.Function):
@@ -59,9 +76,13 @@ class _PositionalEncoding(torch.autograd.Function):
         sin, cos = out[:, dim : dim + span], out[:, dim + span :]
         t = g[:, dim : dim + span] * cos
         t.addcmul_(g[:, dim + span :], sin, value=-1.0)
-        freqs = 2.0 ** torch.arange(nf, dtype=g.dtype, device=g.device)
-        grad = (t.view(p, dim, nf) * freqs).sum(-1)
-        return grad.add_(g[:, :dim]), None
+        t = t.view(p, dim, nf)
+        # sum_l 2^l t[:, :, l], one strided read per frequency (a broadcast multiply and a sum
+        # over a trailing axis of size nf do not vectorise)
+        grad = torch.add(g[:, :dim], t[:, :, 0])
+        for l in range(1, nf):
+            grad.add_(t[:, :, l], alpha=2.0**l)
+        return grad, None
 
 
 def positional_encoding_dim(dim: int, num_freqs: int) -> int:
