@@ -58,6 +58,18 @@ def test_mlp_on_batches_that_take_the_padded_gemm_layouts(dtype, widths, extra):
         torch.testing.assert_close(a, b, **tol)
 
 
+def test_mlp_thin_output_layer_weight_gradient_in_row_blocks():
+    # more rows than two blocks of the thin-layer weight gradient (4096 rows each), a ragged last one
+    torch.manual_seed(4)
+    m = MLP([8, 16, 3])
+    x = torch.randn(9000, 8, requires_grad=True)
+    out, ref = m(x), plain_mlp(m, x)
+    g = torch.randn_like(out)
+    params = [x, *m.parameters()]
+    for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-4)  # sums of 9000 products, other orders
+
+
 def test_mlp_gradients_in_parameters_only_and_input_only():
     torch.manual_seed(1)
     m = MLP([6, 9, 9, 2]).double()

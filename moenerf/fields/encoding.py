@@ -325,7 +325,17 @@ def _weight_grad(g: Tensor, a: Tensor) -> Tensor:
     layer's output width is a multiple of 8 (the thin-output products run at half speed)."""
     if g.shape[1] % _GEMM_WIDTH == 0 and a.shape[1] % _GEMM_WIDTH != 0:
         return a.t().mm(g).t().contiguous()
+    if g.shape[1] < _GEMM_WIDTH and g.shape[0] > 2 * _THIN_ROWS:
+        # a thin output layer (rgb: 3): in blocks of rows that stay in cache, summed
+        # ([3, 262k] x [262k, 128]: 43 -> 26 ms)
+        out = g[:_THIN_ROWS].t().mm(a[:_THIN_ROWS])
+        for start in range(_THIN_ROWS, g.shape[0], _THIN_ROWS):
+            out.addmm_(g[start : start + _THIN_ROWS].t(), a[start : start + _THIN_ROWS])
+        return out
     return g.t().mm(a)
+
+
+_THIN_ROWS = 4096
 
 
 def _padded_mm(g: Tensor, w: Tensor, cols: int) -> Tensor:
