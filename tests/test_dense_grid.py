@@ -121,7 +121,16 @@ def _reference(grid, xn):
     return ref, out
 
 
-@pytest.mark.parametrize("where", ["inside", "beyond the faces", "on the faces and corners"])
+def _on_faces(n: int) -> torch.Tensor:
+    # inside points with a random third of their coordinates moved onto a face (-1 or 1): more
+    # points than vertices, so the backward pass takes the stencil path with vertices at u = n - 1
+    g = torch.Generator().manual_seed(5)
+    xn = torch.rand(n, 3, generator=g) * 2 - 1
+    face = torch.rand(n, 3, generator=g) < 1 / 3
+    return torch.where(face, torch.sign(xn), xn)
+
+
+@pytest.mark.parametrize("where", ["inside", "beyond the faces", "on the faces and corners", "many on the faces"])
 def test_grid_lookup_equals_grid_sample_with_zero_padding(where):
     from moenerf.fields.encoding import DenseGrid
 
@@ -131,6 +140,7 @@ def test_grid_lookup_equals_grid_sample_with_zero_padding(where):
         "inside": torch.rand(4000, 3) * 2 - 1,
         "beyond the faces": torch.rand(4000, 3) * 3.6 - 1.8,  # some more than a cell out: zero
         "on the faces and corners": torch.tensor([[1.0, 1.0, 1.0], [-1.0, -1.0, -1.0], [1.0, 0.0, -1.0], [1.0 + 1e-6, 0.3, 0.2]]),
+        "many on the faces": _on_faces(4000),
     }[where]
     out = grid(xn)
     ref, expected = _reference(grid, xn)

@@ -70,6 +70,26 @@ def test_weighted_row_gather_gradcheck_wide_and_narrow_tables():
     assert torch.autograd.gradcheck(lambda a: weighted_row_gather(idx.int(), w.detach(), a), (wide,))
 
 
+@pytest.mark.parametrize("channels", [6, 2])
+def test_weighted_row_gather_with_a_stencil_matches_the_plain_backward(channels):
+    # two groups of rows (two grids of one table, corners at other offsets in each), more stencils
+    # than table rows so the backward pass sorts first rows only; narrow tables ignore the stencil
+    g = torch.Generator().manual_seed(6)
+    groups = ((0, 20, (0, 1, 5, 6)), (20, 32, (0, 1, 4, 5)))
+    first = torch.cat([torch.randint(0, 14, (30,), generator=g), 20 + torch.randint(0, 7, (25,), generator=g)])
+    shifts = torch.tensor([groups[0][2]] * 30 + [groups[1][2]] * 25)
+    idx = (first[:, None] + shifts).int()
+    w = torch.rand(55, 4, dtype=torch.float64, generator=g)
+    table = torch.randn(32, channels, dtype=torch.float64, requires_grad=True)
+    (out,) = weighted_row_gather(idx, w, table, stencil=groups)
+    (ref,) = weighted_row_gather(idx, w, table)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    gout = torch.randn_like(out)
+    torch.testing.assert_close(torch.autograd.grad(out, table, gout)[0], torch.autograd.grad(ref, table, gout)[0],
+                               rtol=1e-12, atol=1e-12)  # other summation orders, float64
+    assert torch.autograd.gradcheck(lambda t: weighted_row_gather(idx, w, t, stencil=groups), (table,))
+
+
 def test_vertices_box_corners_and_cell_boundaries_read_stored_values_exactly():
     enc = VMEncoding([3, 4, 5], 2).double()
     res = torch.tensor(enc.resolution, dtype=torch.float64)
@@ -252,7 +272,8 @@ def test_fitting_a_smooth_field_drives_the_loss_down():
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_fused_vm_features_match_products_sum_and_projection(dtype):
+@pytest.mark.parametrize("channels", [(3, 4), (6, 8)])  # narrow tables (histograms), wide ones (stencil sort)
+def test_fused_vm_features_match_products_sum_and_projection(dtype, channels):
     # vm_features (one autograd function, in-place backward, shared sorts) against the plain
     # composition vm_products -> sum / matmul, outputs and every table gradient; points in, on the
     # faces of and outside the box.  float64 at 1e-10 (summation order only), float32 at its defaults.
@@ -260,8 +281,8 @@ def test_fused_vm_features_match_products_sum_and_projection(dtype):
 
     torch.manual_seed(3)
     tol = dict(rtol=1e-10, atol=1e-10) if dtype == torch.float64 else {}
-    dv, av = VMEncoding([5, 7, 4], 3).to(dtype), VMEncoding([5, 7, 4], 4).to(dtype)
-    basis = torch.randn(6, 12, dtype=dtype, requires_grad=True)
+    dv, av = VMEncoding([5, 7, 4], channels[0]).to(dtype), VMEncoding([5, 7, 4], channels[1]).to(dtype)
+    basis = torch.randn(6, 3 * channels[1], dtype=dtype, requires_grad=True)
     xn = torch.rand(300, 3, dtype=dtype) * 2.2 - 1.1
     xn[:10, 0] = 1.0
     c = dv.corners(xn)

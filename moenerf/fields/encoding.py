@@ -89,7 +89,7 @@ def positional_encoding_dim(dim: int, num_freqs: int) -> int:
     return dim * (1 + 2 * num_freqs)
 
 
-def trilinear_corners(xn: Tensor, shape: tuple[int, int, int]) -> tuple[Tensor, Tensor]:
+def trilinear_corners(xn: Tensor, shape: tuple[int, int, int], with_stencil: bool = False):
     """The 8 vertices of each point's cell in a vertex grid of ``shape`` over [-1, 1]^3 and their
     trilinear weights: rows [P, 8] (vertex (i, j, k) is row (i * ny + j) * nz + k; x indexes i)
     and weights [P, 8].
@@ -101,20 +101,29 @@ def trilinear_corners(xn: Tensor, shape: tuple[int, int, int]) -> tuple[Tensor, 
     once: elementwise ops over a [P, 3] (or [P, 2, 2, 2]) layout loop over a tiny inner dimension
     and do not vectorise.  Rows are int32 (sorting them in the backward pass is about twice as
     fast as int64) while the grid has < 2^31 vertices.
+    With ``with_stencil``: (idx, w, stencil), the stencil of :func:`weighted_row_gather`
+    (corner k at a constant offset from corner 0) where every point has all 8 vertices inside
+    the grid, else None.
     """
     itype = torch.int32 if shape[0] * shape[1] * shape[2] < 2**31 else torch.int64
     strides = (shape[1] * shape[2], shape[2], 1)
+    inside = min(shape) >= 2
     rows, weights = [], []
     for axis in range(3):
         n = shape[axis]
         u = (xn[:, axis] + 1.0) * (0.5 * (n - 1))  # vertex units
         lo = u.floor()
-        f = u - lo
-        if bool(((lo >= 0) & (lo <= n - 2)).all()):  # every point strictly inside: the common case
+        if bool(((u >= 0) & (u <= n - 1)).all()):  # every point inside the grid: the common case
+            # the last vertex (u = n - 1) as the far end of the last cell: weight 0 on its left
+            # vertex, 1 on it, the value grid_sample reads there, and all 8 vertices in the grid
+            lo = lo.clamp_(max=n - 2)
+            f = u - lo
             w_lo, w_hi = 1.0 - f, f
             i_lo = lo.to(itype)
             i_hi = i_lo + 1
-        else:  # the last vertex of the axis (f == 0 there) and points near or beyond a face
+        else:  # points near or beyond a face
+            f = u - lo
+            inside = False
             zero = torch.zeros_like(f)
             w_lo = torch.where((lo >= 0) & (lo <= n - 1), 1.0 - f, zero)
             w_hi = torch.where((lo >= -1) & (lo <= n - 2), f, zero)
@@ -134,7 +143,11 @@ def trilinear_corners(xn: Tensor, shape: tuple[int, int, int]) -> tuple[Tensor, 
     for k in range(8):
         torch.add(xy_rows[k // 2], (z0, z1)[k % 2], out=idx[:, k])
         torch.mul(xy_weights[k // 2], (c0, c1)[k % 2], out=w[:, k])
-    return idx, w
+    if not with_stencil:
+        return idx, w
+    sx, sy, _ = strides
+    offsets = tuple(i * sx + j * sy + k for i in (0, 1) for j in (0, 1) for k in (0, 1))
+    return idx, w, (((0, shape[0] * shape[1] * shape[2], offsets),) if inside else None)
 
 
 class DenseGrid(nn.Module):
@@ -198,8 +211,8 @@ class DenseGrid(nn.Module):
             g = xn.flip(-1).reshape(1, 1, 1, -1, 3).to(self.grid.dtype)
             out = F.grid_sample(self.channels_first(), g, mode="bilinear", padding_mode="zeros", align_corners=True)
             return out.reshape(-1, 1)
-        idx, w = trilinear_corners(xn.to(self.grid.dtype), self.shape)
-        return weighted_row_gather(idx, w, self.table())[0]
+        idx, w, stencil = trilinear_corners(xn.to(self.grid.dtype), self.shape, with_stencil=True)
+        return weighted_row_gather(idx, w, self.table(), stencil=stencil)[0]
 
     @torch.no_grad()
     def resample(self, shape: list[int] | tuple[int, int, int]) -> None:
@@ -408,22 +421,23 @@ class _WeightedRowGather(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, idx: Tensor, w: Tensor, *tables: Tensor):
+    def forward(ctx, idx: Tensor, w: Tensor, stencil, *tables: Tensor):
         ctx.save_for_backward(idx, w, *tables)
+        ctx.stencil = stencil
         return tuple(bag_sum(idx, w, t) for t in tables)
 
     @staticmethod
     def backward(ctx, *grads: Tensor):
         idx, w, *tables = ctx.saved_tensors
-        wanted = [g if ctx.needs_input_grad[2 + i] else None for i, g in enumerate(grads)]
-        table_grads = row_gather_backward(idx, w, wanted, [t.shape[0] for t in tables])
+        wanted = [g if ctx.needs_input_grad[3 + i] else None for i, g in enumerate(grads)]
+        table_grads = row_gather_backward(idx, w, wanted, [t.shape[0] for t in tables], stencil=ctx.stencil)
         grad_w = None
         if ctx.needs_input_grad[1]:
             grad_w = torch.zeros_like(w)
             for t, g in zip(tables, grads):
                 if g is not None:
                     grad_w = grad_w + (F.embedding(idx, t) * g[:, None, :]).sum(-1)
-        return (None, grad_w, *table_grads)
+        return (None, grad_w, None, *table_grads)
 
 
 def bag_sum(idx: Tensor, w: Tensor, table: Tensor) -> Tensor:
@@ -435,13 +449,23 @@ def bag_sum(idx: Tensor, w: Tensor, table: Tensor) -> Tensor:
     return F.embedding_bag(idx, table.detach(), mode="sum", per_sample_weights=w.detach())
 
 
-def row_gather_backward(idx: Tensor, w: Tensor, grads: list[Tensor | None], rows: list[int]) -> list[Tensor | None]:
+Stencil = tuple[tuple[int, int, tuple[int, ...]], ...]
+
+
+def row_gather_backward(idx: Tensor, w: Tensor, grads: list[Tensor | None], rows: list[int],
+                        stencil: Stencil | None = None) -> list[Tensor | None]:
     """The table gradients of :func:`weighted_row_gather`: for each [Q, C] output gradient g (or
     None), the [rows, C] table gradient W^T g, where W [Q, rows] holds w[q, k] at idx[q, k].
 
     Narrow tables (C <= 4, hash levels) take one weighted ``bincount`` per channel; wide ones
     (VM planes) a stable sort of the indices, done once and shared by every wide table, then one
-    ``embedding_bag`` of the gradient rows per table (a sorted segment sum)."""
+    ``embedding_bag`` of the gradient rows per table (a sorted segment sum).  With a ``stencil``
+    (see :func:`weighted_row_gather`) and no more table rows than stencils, wide tables sort the
+    Q first rows instead of the Q*K indices (:func:`_stencil_backward`)."""
+    if stencil is not None and max(rows) <= idx.shape[0] and any(g is not None and g.shape[1] > 4 for g in grads):
+        wide = _stencil_backward(idx, w, [g if g is not None and g.shape[1] > 4 else None for g in grads], rows, stencil)
+        narrow = row_gather_backward(idx, w, [g if g is not None and g.shape[1] <= 4 else None for g in grads], rows)
+        return [a if a is not None else b for a, b in zip(wide, narrow)]
     flat_idx = idx.reshape(-1)
     order = None
     out: list[Tensor | None] = []
@@ -470,11 +494,46 @@ def row_gather_backward(idx: Tensor, w: Tensor, grads: list[Tensor | None], rows
     return out
 
 
-def weighted_row_gather(idx: Tensor, w: Tensor, *tables: Tensor) -> tuple[Tensor, ...]:
+def _stencil_backward(idx: Tensor, w: Tensor, grads: list[Tensor | None], rows: list[int],
+                      stencil: Stencil) -> list[Tensor | None]:
+    """W^T g for stencil gathers (idx[q, k] = idx[q, 0] + offsets[k] for every q whose first row
+    lies in a group's [start, stop)): the stencils sorted by their first row once (Q entries,
+    not Q*K), then per corner k one ``embedding_bag`` of the gradient rows per first row,
+    weighted by w[:, k], added into the table shifted by offsets[k] (group by group)."""
+    first = idx[:, 0]
+    sorted_first, order = torch.sort(first, stable=True)  # stable: reproducible sums
+    cells = max(rows)
+    counts = torch.bincount(sorted_first, minlength=cells)
+    offsets = torch.zeros(cells, dtype=torch.long, device=idx.device)
+    torch.cumsum(counts[:-1], 0, out=offsets[1:])
+    w_sorted = w.index_select(0, order).t().contiguous()  # [K, Q]: corner k's weights in sorted order
+    out: list[Tensor | None] = []
+    for g, n in zip(grads, rows):
+        if g is None:
+            out.append(None)
+            continue
+        g = g.contiguous()
+        t = g.new_zeros(n, g.shape[1])
+        for k in range(idx.shape[1]):
+            part = F.embedding_bag(order, g, offsets[:n], mode="sum", per_sample_weights=w_sorted[k].to(g.dtype))
+            for start, stop, shifts in stencil:
+                shift = shifts[k]
+                t[start + shift : stop].add_(part[start : stop - shift])
+        out.append(t)
+    return out
+
+
+def weighted_row_gather(idx: Tensor, w: Tensor, *tables: Tensor, stencil: Stencil | None = None) -> tuple[Tensor, ...]:
     """For each table [R, C]: [Q, C] with row q = sum_k w[q, k] * table[idx[q, k]].
 
     idx: [Q, K] int32 or int64 in [0, R); w: [Q, K] of the tables' dtype.  Differentiable in the tables
-    and in w.  Q = 0 gives empty outputs."""
+    and in w.  Q = 0 gives empty outputs.
+
+    ``stencil``, where the caller knows it: groups ``(start, stop, offsets)`` of table rows such
+    that every row q whose first index idx[q, 0] lies in [start, stop) has idx[q, k] =
+    idx[q, 0] + offsets[k], all within [start, stop) (the K corners of a cell of one grid), and
+    every first index lies in a group.  The backward pass of
+    wide tables then sorts Q first indices instead of Q*K (:func:`_stencil_backward`)."""
     if idx.shape[0] == 0:
         return tuple(t.new_zeros(0, t.shape[1]) for t in tables)
-    return _WeightedRowGather.apply(idx, w, *tables)
+    return _WeightedRowGather.apply(idx, w, stencil, *tables)

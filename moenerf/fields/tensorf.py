@@ -75,12 +75,15 @@ class VMCorners:
     the tables have < 2^31 rows (sorting them for the backward pass is about twice as fast).
     """
 
-    __slots__ = ("plane_idx", "plane_w", "line_idx", "line_w", "inside", "num_points")
+    __slots__ = ("plane_idx", "plane_w", "line_idx", "line_w", "inside", "num_points", "plane_stencil", "line_stencil")
 
-    def __init__(self, plane_idx, plane_w, line_idx, line_w, inside, num_points):
+    def __init__(self, plane_idx, plane_w, line_idx, line_w, inside, num_points, plane_stencil=None, line_stencil=None):
         self.plane_idx, self.plane_w = plane_idx, plane_w
         self.line_idx, self.line_w = line_idx, line_w
         self.inside, self.num_points = inside, num_points
+        # the stencils of weighted_row_gather: each plane's 4 corners and each line's 2 at fixed
+        # offsets from the first (every cell inside its plane or line, see vm_corners)
+        self.plane_stencil, self.line_stencil = plane_stencil, line_stencil
 
 
 class VMEncoding(nn.Module):
@@ -231,7 +234,14 @@ def vm_corners(xn: Tensor, resolution: list[int], dtype: torch.dtype = torch.flo
         line_off += line_sizes[i]
     plane_w = _stack_columns(plane_w, 4)
     line_w = _stack_columns(line_w, 2)
-    return VMCorners(plane_idx.view(3 * p_count, 4), plane_w, line_idx.view(3 * p_count, 2), line_w, inside > 0, p_count)
+    plane_stencil, line_stencil, p0, l0 = [], [], 0, 0
+    for (a, _), size, lsize in zip(PLANE_AXES, plane_sizes, line_sizes):
+        width = resolution[a]
+        plane_stencil.append((p0, p0 + size, (0, 1, width, width + 1)))
+        line_stencil.append((l0, l0 + lsize, (0, 1)))
+        p0, l0 = p0 + size, l0 + lsize
+    return VMCorners(plane_idx.view(3 * p_count, 4), plane_w, line_idx.view(3 * p_count, 2), line_w, inside > 0, p_count,
+                     tuple(plane_stencil), tuple(line_stencil))
 
 
 def _stack_columns(columns: list[tuple[tuple[Tensor, ...], ...]], k: int) -> Tensor:
@@ -276,7 +286,7 @@ def vm_features(c: VMCorners, density: tuple[Tensor, Tensor], app: tuple[Tensor,
         dens, prod = vm_products(c, *density, *app[:2])
         return dens.sum(dim=1), prod @ app[2].t()
     tables = (*density, *(app if app is not None else (None, None, None)))
-    return _VMFeatures.apply(c.plane_idx, c.plane_w, c.line_idx, c.line_w, *tables)
+    return _VMFeatures.apply(c.plane_idx, c.plane_w, c.line_idx, c.line_w, (c.plane_stencil, c.line_stencil), *tables)
 
 
 class _VMFeatures(torch.autograd.Function):
@@ -289,8 +299,9 @@ class _VMFeatures(torch.autograd.Function):
     so a second backward through one graph fails autograd's version check."""
 
     @staticmethod
-    def forward(ctx, plane_idx, plane_w, line_idx, line_w, planes_d, lines_d, planes_a, lines_a, basis):
+    def forward(ctx, plane_idx, plane_w, line_idx, line_w, stencils, planes_d, lines_d, planes_a, lines_a, basis):
         p_count = plane_idx.shape[0] // 3
+        ctx.stencils = stencils
         ctx.plane_rows = [t.shape[0] for t in (planes_d, planes_a) if t is not None]
         ctx.line_rows = [t.shape[0] for t in (lines_d, lines_a) if t is not None]
         pf_d = bag_sum(plane_idx, plane_w, planes_d).view(p_count, -1)
@@ -314,22 +325,23 @@ class _VMFeatures(torch.autograd.Function):
         plane_idx, plane_w, line_idx, line_w, pf_d, lf_d, *app = ctx.saved_tensors
         needs = ctx.needs_input_grad
         plane_grads, line_grads = [None] * len(ctx.plane_rows), [None] * len(ctx.line_rows)
-        if g_dens is not None and (needs[4] or needs[5]):
+        if g_dens is not None and (needs[5] or needs[6]):
             gd = g_dens[:, None]
             plane_grads[0], line_grads[0] = lf_d.mul_(gd), pf_d.mul_(gd)  # d/dp = g l, d/dl = g p
         grad_basis = None
         if app and g_feat is not None:
             pf_a, lf_a, prod, basis = app
-            if needs[8]:
+            if needs[9]:
                 grad_basis = g_feat.t().mm(prod)
-            if needs[6] or needs[7]:
+            if needs[7] or needs[8]:
                 g_prod = torch.mm(g_feat, basis, out=prod)
                 plane_grads[1], line_grads[1] = lf_a.mul_(g_prod), pf_a.mul_(g_prod)
-        out_planes = row_gather_backward(plane_idx, plane_w, [_flat(g) for g in plane_grads], ctx.plane_rows)
-        out_lines = row_gather_backward(line_idx, line_w, [_flat(g) for g in line_grads], ctx.line_rows)
+        plane_stencil, line_stencil = ctx.stencils
+        out_planes = row_gather_backward(plane_idx, plane_w, [_flat(g) for g in plane_grads], ctx.plane_rows, plane_stencil)
+        out_lines = row_gather_backward(line_idx, line_w, [_flat(g) for g in line_grads], ctx.line_rows, line_stencil)
         out_planes += [None] * (2 - len(out_planes))
         out_lines += [None] * (2 - len(out_lines))
-        return (None, None, None, None, out_planes[0], out_lines[0], out_planes[1], out_lines[1], grad_basis)
+        return (None, None, None, None, None, out_planes[0], out_lines[0], out_planes[1], out_lines[1], grad_basis)
 
 
 def _flat(g: Tensor | None) -> Tensor | None:
