@@ -164,7 +164,7 @@ class Connection:
         return status, fields, payload
 
 
-async def run_clients(args, base: str) -> dict:
+async def run_clients(args, base: str, probe) -> dict:
     import httpx
 
     headers = {"Authorization": f"Bearer {args.token}"}
@@ -230,6 +230,7 @@ async def run_clients(args, base: str) -> dict:
     t0 = time.perf_counter()
     await asyncio.gather(*(client_loop() for _ in range(args.clients)))
     wall = time.perf_counter() - t0
+    at_end = probe()  # the CPU counters before the listing below, which is no submission's cost
     # every accepted submission is one job: list them all back
     listed: list[str] = []
     offset = 0
@@ -242,7 +243,7 @@ async def run_clients(args, base: str) -> dict:
             if offset >= page["total"]:
                 break
     return {"first": first, "retried": retried, "errors": errors, "by_key": by_key, "mismatched": mismatched,
-            "listed": listed, "wall": wall, "transport_retries": transport_retries}
+            "listed": listed, "wall": wall, "transport_retries": transport_retries, "at_end": at_end}
 
 
 WARM_PRESETS = ([], ["experiment=tiny"], ["experiment=quick"], ["experiment=paper"])  # service.planning.Planner.PRESETS
@@ -372,13 +373,13 @@ def run_once(args, plan_process: str) -> int:
         planner_pid = plan_server_of(pid, timeout=0.0 if plan_process == "off" else 30.0)
         refusal = sweep_refusal(args, base, pid)
         before = proc_memory(pid) if pid else {}
-        cpu0, own0 = (proc_cpu_seconds(pid) if pid else float("nan")), time.process_time()
-        plan0 = proc_cpu_seconds(planner_pid) if planner_pid else 0.0
-        machine0, span0 = machine_cpu_seconds(), time.perf_counter()
-        res = asyncio.run(run_clients(args, base))
-        cpu1, own1 = (proc_cpu_seconds(pid) if pid else float("nan")), time.process_time()
-        plan1 = proc_cpu_seconds(planner_pid) if planner_pid else 0.0
-        machine1, span1 = machine_cpu_seconds(), time.perf_counter()
+        def probe() -> tuple:
+            return ((proc_cpu_seconds(pid) if pid else float("nan")), time.process_time(),
+                    (proc_cpu_seconds(planner_pid) if planner_pid else 0.0), machine_cpu_seconds(), time.perf_counter())
+
+        cpu0, own0, plan0, machine0, span0 = probe()
+        res = asyncio.run(run_clients(args, base, probe))
+        cpu1, own1, plan1, machine1, span1 = res["at_end"]
         after = proc_memory(pid) if pid else {}
         planner_memory = proc_memory(planner_pid) if planner_pid else {}
     finally:
@@ -410,7 +411,7 @@ def run_once(args, plan_process: str) -> int:
         planned = f", its plan server {plan1 - plan0:.2f} s" if planner_pid else ""
         print(f"  machine CPU          : API {cpu1 - cpu0:.2f} s{planned}, these clients {own1 - own0:.2f} s, every other "
               f"process {max(others, 0.0):.2f} s, stolen by the hypervisor {machine1[1] - machine0[1]:.2f} s, "
-              f"in {span1 - span0:.1f} s (the load and listing the jobs back) on {os.cpu_count()} cores")
+              f"in {span1 - span0:.1f} s (the load; listing the jobs back after it is not counted) on {os.cpu_count()} cores")
     if retried:
         print(f"  retry (same key)     : {len(retried)} retries, p50 {percentile(retried, 50) * 1000:.0f} ms, "
               f"p99 {percentile(retried, 99) * 1000:.0f} ms, returned a different job: {res['mismatched']}")
