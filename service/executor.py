@@ -44,7 +44,7 @@ from pathlib import Path
 from service.execution import holder_alive, process_alive
 from service.results import collect_results
 from service.settings import Settings
-from service.stage_process import EXIT_WAIT
+from service.stage_process import EXIT_WAIT, close_server
 from service.store import JobStore
 
 log = logging.getLogger("service.executor")
@@ -143,13 +143,7 @@ class StageServer:
 
     def close(self, timeout: float = 10.0) -> None:
         """Close the pipe (the server exits; stage processes still running go on)."""
-        with contextlib.suppress(OSError, ValueError):
-            self.proc.stdin.close()
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(10)
+        close_server(self.proc, timeout)
 
 
 class LocalExecutor:

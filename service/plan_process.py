@@ -46,6 +46,7 @@ from typing import Any, BinaryIO
 from service.errors import RequestInvalid
 from service.planning import Planner
 from service.settings import ENV_PREFIX, Settings
+from service.stage_process import close_server
 from service.store.values import NewJob, NewStage
 
 log = logging.getLogger("service.plan_process")
@@ -197,13 +198,7 @@ class PlanServer:
             fut.set_exception(PlannerGone(f"the plan server exited (status {self.proc.poll()})"))
 
     def close(self, timeout: float = 5.0) -> None:
-        with contextlib.suppress(OSError, ValueError):
-            self.proc.stdin.close()
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
+        close_server(self.proc, timeout)
 
 
 class RemotePlanner(Planner):

@@ -58,6 +58,21 @@ PRELOAD = ("torch", "torch._dynamo", "mlflow", "mlflow.store.tracking.sqlalchemy
 log = logging.getLogger("service.stage_process")
 
 
+def close_server(proc, timeout: float) -> None:
+    """End a server child that serves its stdin (the stage server, the plan server): close
+    the pipe, wait ``timeout`` s for it to exit, then kill it."""
+    import contextlib
+    import subprocess
+
+    with contextlib.suppress(OSError, ValueError):
+        proc.stdin.close()
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout)
+
+
 def owner_id() -> str:
     """The lease owner string: ``host:pid:nonce`` (the executor checks the pid on its host)."""
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:12]}"

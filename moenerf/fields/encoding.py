@@ -484,14 +484,21 @@ def row_gather_backward(idx: Tensor, w: Tensor, grads: list[Tensor | None], rows
             continue
         # wide tables (VM planes): sort the indices once, then one fused weighted sum per row
         if order is None:
-            sorted_idx, order = torch.sort(flat_idx, stable=True)  # stable: reproducible sums
-            counts = torch.bincount(sorted_idx, minlength=max(rows))
-            offsets = torch.zeros(counts.shape[0], dtype=torch.long, device=idx.device)
-            torch.cumsum(counts[:-1], 0, out=offsets[1:])
+            order, offsets = _sorted_bags(flat_idx, max(rows))
             source_rows = torch.div(order, idx.shape[1], rounding_mode="floor")
             source_w = w.reshape(-1)[order]
         out.append(F.embedding_bag(source_rows, g, offsets[:n], mode="sum", per_sample_weights=source_w.to(g.dtype)))
     return out
+
+
+def _sorted_bags(keys: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """``keys`` sorted (stable: reproducible sums) as ``embedding_bag`` bags, one per key value
+    in [0, n): the order of the entries and each bag's offset into it."""
+    sorted_keys, order = torch.sort(keys, stable=True)
+    counts = torch.bincount(sorted_keys, minlength=n)
+    offsets = torch.zeros(counts.shape[0], dtype=torch.long, device=keys.device)
+    torch.cumsum(counts[:-1], 0, out=offsets[1:])
+    return order, offsets
 
 
 def _stencil_backward(idx: Tensor, w: Tensor, grads: list[Tensor | None], rows: list[int],
@@ -500,12 +507,7 @@ def _stencil_backward(idx: Tensor, w: Tensor, grads: list[Tensor | None], rows: 
     lies in a group's [start, stop)): the stencils sorted by their first row once (Q entries,
     not Q*K), then per corner k one ``embedding_bag`` of the gradient rows per first row,
     weighted by w[:, k], added into the table shifted by offsets[k] (group by group)."""
-    first = idx[:, 0]
-    sorted_first, order = torch.sort(first, stable=True)  # stable: reproducible sums
-    cells = max(rows)
-    counts = torch.bincount(sorted_first, minlength=cells)
-    offsets = torch.zeros(cells, dtype=torch.long, device=idx.device)
-    torch.cumsum(counts[:-1], 0, out=offsets[1:])
+    order, offsets = _sorted_bags(idx[:, 0], max(rows))
     w_sorted = w.index_select(0, order).t().contiguous()  # [K, Q]: corner k's weights in sorted order
     out: list[Tensor | None] = []
     for g, n in zip(grads, rows):
