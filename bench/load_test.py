@@ -350,6 +350,8 @@ def main() -> int:
         args.overrides = ["experiment=tiny"] if args.planner == "real" else []
     if args.url and len(args.plan_process) > 1:
         p.error("--plan-process takes one value with --url (the running API's setting is its own)")
+    if args.database_url and len(args.plan_process) > 1:
+        p.error("--plan-process takes one value with --database-url (each run lists its jobs back from an empty store)")
     status = 0
     for index, mode in enumerate(args.plan_process):
         if index:
