@@ -309,3 +309,64 @@ def test_fitting_a_smooth_field_drives_the_loss_down():
     with torch.no_grad():
         last = float(loss_fn())
     assert math.isfinite(last) and last < 0.1 * first
+
+
+def _plain_chunks(enc: HashEncoding, xn: torch.Tensor) -> torch.Tensor:
+    """The plain composition the table-only path replaces: per chunk, weighted_row_gather on the
+    level-major stencils (autograd's own backward: a bincount per channel per chunk, the chunks'
+    tables summed), transposed to [P, L*F] and concatenated."""
+    chunk = enc._chunk_points()
+    return torch.cat([enc._encode(xn[s : s + chunk]) for s in range(0, xn.shape[0], chunk)])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("features", [4, 2, 3])  # rows of 16 / 8 bytes move as one element; 3 (12 bytes) the plain copy
+def test_table_only_path_matches_the_plain_chunks_outputs_and_gradients(dtype, features):
+    torch.manual_seed(0)
+    enc = HashEncoding(4, features, 9, 3, 24, axis_scale=(1.0, 0.6, 1.0)).to(dtype)
+    assert any(enc.dense_levels) and not all(enc.dense_levels)
+    with torch.no_grad():
+        enc.table.normal_()  # O(1) entries and gradients, so the tolerances below are relative ones
+    enc.max_entries = 8 * 4 * 100  # 100 points per chunk: 7 chunks, the last one ragged
+    xn = torch.rand(650, 3, dtype=dtype) * 2.2 - 1.1  # some outside the box
+    g = torch.randn(650, enc.out_dim, dtype=dtype)
+    out = enc(xn)
+    assert out.grad_fn is not None and "HashGather" in type(out.grad_fn).__name__
+    out.backward(g)
+    grad = enc.table.grad.clone()
+    enc.table.grad = None
+    ref = _plain_chunks(enc, xn)
+    ref.backward(g)
+    # The forward is the same per-chunk embedding_bag and a transposing copy; rounding can only
+    # differ by where a row falls in a vectorised kernel.  The gradient sums the same products in
+    # another order (one histogram over the batch instead of one per chunk, then summed): a
+    # row's sum of up to a few hundred O(1) terms differs by rounding, ~1e-6 relative in float32
+    # and ~1e-15 in float64; a wrong row, weight or chunk offset moves entries by O(1).
+    tol = dict(rtol=1e-5, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out, ref, **tol)
+    torch.testing.assert_close(grad, enc.table.grad, **tol)
+    with torch.no_grad():  # the no-grad path (render) reads the same
+        torch.testing.assert_close(enc(xn), ref, **tol)
+
+
+def test_table_only_path_against_the_paper_definition_in_one_chunk():
+    enc = HashEncoding(3, 4, 7, 2, 10).double()
+    with torch.no_grad():
+        enc.table.normal_()
+    xn = torch.rand(200, 3, dtype=torch.float64) * 2 - 1
+    g = torch.randn(200, enc.out_dim, dtype=torch.float64)
+    enc(xn).backward(g)
+    grad = enc.table.grad.clone()
+    enc.table.grad = None
+    reference_encoding(enc, xn).backward(g)
+    # two float64 computations of the same sums (see the paper-definition test above)
+    torch.testing.assert_close(grad, enc.table.grad, rtol=1e-10, atol=1e-12)
+
+
+def test_positions_that_need_a_gradient_take_the_plain_path():
+    enc = HashEncoding(2, 4, 6, 2, 8).double()
+    x = (torch.rand(30, 3, dtype=torch.float64) * 1.8 - 0.9).requires_grad_()
+    out = enc(x)
+    assert "HashGather" not in type(out.grad_fn).__name__
+    out.sum().backward()
+    assert x.grad is not None and enc.table.grad is not None

@@ -36,12 +36,16 @@ cell, as for the grids, would cost 7x more samples for little gain.)
 
 Speed on the CPU: all levels and all 8 corners are computed in a handful of tensor ops in a
 level-major layout ([L, P, 8], so each level's gathers stay in one table region; each corner
-written in place into its column), gathered and weighed in one ``embedding_bag`` call and
-back-propagated by per-channel weighted histograms (see
-:func:`moenerf.fields.encoding.weighted_row_gather`); batches are processed in chunks of at
-most ``max_entries`` corner entries (2^22: a chunk's [L*P, 8] temporaries stay under glibc's
-32 MiB mmap threshold, so they reuse heap memory instead of faulting in fresh pages; 2^23 was
-about 10% slower per training step).
+written in place into its column, 2^21 corner entries at a time), gathered and weighed in one
+``embedding_bag`` call per chunk of at most ``max_entries`` corner entries (2^24: 262k points at
+8 levels; the longer each level's run of lookups, the faster the gather: 57 against 113 ms per
+262k points for runs of 131k against 4k points), and each chunk's level-major features copied
+straight into their rows of the [P, L*F] output.  When only the table needs a gradient (training:
+the positions are data) the encoding is one autograd function (``_HashGather``): the stencils of
+the whole batch are kept and the table gradient is one weighted ``bincount`` per feature over the
+batch (:func:`hash_table_grad`).  Positions that need a gradient take the plain composition
+(:func:`moenerf.fields.encoding.weighted_row_gather` per chunk, concatenated), which the tests
+compare the fast path with.
 """
 
 from __future__ import annotations
@@ -52,13 +56,18 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from moenerf import cost
 from moenerf.fields import register
 from moenerf.fields.base import Field
-from moenerf.fields.encoding import MLP, spherical_harmonics, spherical_harmonics_dim, weighted_row_gather
+from moenerf.fields.encoding import MLP, bag_sum, spherical_harmonics, spherical_harmonics_dim, weighted_row_gather
 
 HASH_PRIMES = (1, 2654435761, 805459861)
+# Stencils are computed this many corner entries at a time (32768 points at 8 levels): their
+# [L, 3, P] and [L, P] temporaries then stay small enough for the cache, which made the corner
+# arithmetic about 15% faster than at the gather chunk's 2^22 entries.
+_CORNER_ENTRIES = 1 << 21
 _INSIDE_EPS = 1e-6
 TRUNC_EXP_MAX = 15.0
 
@@ -94,7 +103,7 @@ class HashEncoding(nn.Module):
         finest_resolution: int = 512,
         axis_scale: tuple[float, float, float] | list[float] = (1.0, 1.0, 1.0),
         init_range: float = 1e-4,
-        max_entries: int = 1 << 22,
+        max_entries: int = 1 << 24,
     ) -> None:
         super().__init__()
         if not 1 <= log2_table_size <= 30:
@@ -148,9 +157,11 @@ class HashEncoding(nn.Module):
         return self._consts[key]
 
     # ---- the encoding --------------------------------------------------------------------------
-    def corners(self, xn: Tensor) -> tuple[Tensor, Tensor]:
+    def corners(self, xn: Tensor, out: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
         """Level-major stencils: idx [L*P, 8] (int32 rows of the table) and trilinear weights
         [L*P, 8] (zero outside the box).  Corner c = 4i + 2j + k is the vertex (x+i, y+j, z+k).
+        ``out``: [L, P, 8] int32 and weight tensors (views whose [P, 8] level slabs are
+        contiguous) to write them into and return (weights not differentiable in the positions then).
 
         The per-axis terms are computed with the points on the innermost axis ([L, 3, P]), so
         each op is one vectorised pass (broadcasting over a trailing axis of size 2 is many
@@ -174,7 +185,10 @@ class HashEncoding(nn.Module):
             code[:, 0] += offsets[:, None]  # the x term carries the level offset (see __init__)
             codes.append(code.to(torch.int32))
         cx, cy, cz = [(codes[0][:, a], codes[1][:, a]) for a in range(3)]  # [L, P] each
-        idx = torch.empty(L, p_count, 8, dtype=torch.int32, device=xn.device)
+        if out is not None:
+            idx = out[0]
+        else:
+            idx = torch.empty(L, p_count, 8, dtype=torch.int32, device=xn.device)
         for i in (0, 1):
             for j in (0, 1):
                 xy = torch.empty_like(cx[0])
@@ -191,35 +205,142 @@ class HashEncoding(nn.Module):
         fy = frac[:, 1] * inside  # the outside mask rides on one axis' weights
         wx, wy, wz = (1.0 - frac[:, 0], frac[:, 0]), (inside - fy, fy), (1.0 - frac[:, 2], frac[:, 2])
         products = [wx[i] * wy[j] for i in (0, 1) for j in (0, 1)]
-        if torch.is_grad_enabled() and frac.requires_grad:  # differentiable in the positions
+        if out is None and torch.is_grad_enabled() and frac.requires_grad:  # differentiable in the positions
             w = torch.stack([products[c // 2] * wz[c % 2] for c in range(8)], dim=-1)
         else:
-            w = torch.empty(L, p_count, 8, dtype=dtype, device=xn.device)
+            w = out[1] if out is not None else torch.empty(L, p_count, 8, dtype=dtype, device=xn.device)
             for c in range(8):
                 torch.mul(products[c // 2], wz[c % 2], out=w[:, :, c])
+        if out is not None:
+            return idx, w
         return idx.view(L * p_count, 8), w.view(L * p_count, 8)
 
+    def _chunk_points(self) -> int:
+        return max(1, self.max_entries // (8 * self.levels))
+
     def _encode(self, xn: Tensor) -> Tensor:
+        """The plain composition, differentiable in the positions too: level-major gathers
+        through :func:`weighted_row_gather`, transposed to [P, L*F]."""
         p_count = xn.shape[0]
         idx, w = self.corners(xn)
         (feat,) = weighted_row_gather(idx, w, self.table)  # [L*P, F], level-major
         return feat.view(self.levels, p_count, self.features_per_level).transpose(0, 1).reshape(p_count, self.out_dim)
+
+    def gather(self, xn: Tensor, table: Tensor, keep: bool = False) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """[P, L*F] features of ``table`` (not differentiated here) in chunks of at most
+        ``max_entries`` corner entries: a chunk's stencils are computed ``_CORNER_ENTRIES`` at a
+        time into its level-major [L, chunk, 8] layout, gathered by one ``embedding_bag`` and
+        copied straight into the chunk's rows of the output.  ``keep``: also the stencils of the
+        whole batch, idx and w [P*L, 8], chunk after chunk, for :func:`hash_table_grad`."""
+        p_count, L, nf = xn.shape[0], self.levels, self.features_per_level
+        chunk = self._chunk_points()
+        step = max(1, min(chunk, _CORNER_ENTRIES // (8 * L)))
+        out = table.new_empty(p_count, L * nf)
+        idx_all = w_all = None
+        if keep:
+            idx_all = torch.empty(p_count * L, 8, dtype=torch.int32, device=xn.device)
+            w_all = torch.empty(p_count * L, 8, dtype=table.dtype, device=xn.device)
+        for s in range(0, p_count, chunk):
+            e = min(p_count, s + chunk)
+            if keep:
+                idx, w = idx_all[s * L : e * L], w_all[s * L : e * L]
+            else:
+                idx = torch.empty((e - s) * L, 8, dtype=torch.int32, device=xn.device)
+                w = torch.empty((e - s) * L, 8, dtype=table.dtype, device=xn.device)
+            iv, wv = idx.view(L, e - s, 8), w.view(L, e - s, 8)
+            for a in range(0, e - s, step):
+                b = min(e - s, a + step)
+                self.corners(xn[s + a : s + b], out=(iv[:, a:b], wv[:, a:b]))
+            _level_to_point_major(bag_sum(idx, w, table), out[s:e], L)
+        return out, idx_all, w_all
 
     def forward(self, xn: Tensor) -> Tensor:
         """xn: [P, 3] in [-1, 1] -> [P, L*F]."""
         p_count = xn.shape[0]
         if p_count == 0:
             return self.table.new_zeros(0, self.out_dim)
-        chunk = max(1, self.max_entries // (8 * self.levels))
-        if p_count <= chunk:
-            return self._encode(xn)
-        return torch.cat([self._encode(xn[s : s + chunk]) for s in range(0, p_count, chunk)])
+        if torch.is_grad_enabled() and xn.requires_grad:  # differentiable in the positions: the plain path
+            chunk = self._chunk_points()
+            if p_count <= chunk:
+                return self._encode(xn)
+            return torch.cat([self._encode(xn[s : s + chunk]) for s in range(0, p_count, chunk)])
+        if torch.is_grad_enabled() and self.table.requires_grad:
+            return _HashGather.apply(self.table, xn.detach(), self)
+        return self.gather(xn, self.table)[0]
 
     def flops_per_point(self) -> int:
         """Per level: trilinear interpolation of F features (2*8*F) plus the spatial hash of the
         8 corners (8*3*2), counted for every level as the convention says (dense levels' index
         arithmetic costs about the same)."""
         return self.levels * (cost.trilinear_flops(self.features_per_level) + cost.HASH_FLOPS_PER_LEVEL_OVERHEAD)
+
+
+def _level_to_point_major(feat: Tensor, out: Tensor, levels: int) -> None:
+    """Copy level-major features [L*P, F] into point-major rows ``out`` [P, L*F] (a view).
+
+    Where a row of F features is 16 or 8 bytes it moves as one complex128 / int64 element: the
+    transposing copy then has L elements per output row instead of L*F (about 1.6x faster for
+    F = 4 float32).  A copy, so the bits are the same whichever way it goes."""
+    p_count, nf = out.shape[0], feat.shape[1]
+    src = feat.view(levels, p_count, nf)
+    unit = {16: torch.complex128, 8: torch.int64}.get(nf * feat.element_size())
+    if unit is not None and out.stride(1) == 1 and out.stride(0) == levels * nf:
+        out.view(unit).copy_(src.view(unit).view(levels, p_count).t())
+    else:
+        out.view(p_count, levels, nf).copy_(src.transpose(0, 1))
+
+
+def _point_to_level_major(g: Tensor, out: Tensor, levels: int) -> None:
+    """The reverse of :func:`_level_to_point_major`: point-major g [P, L*F] into level-major
+    ``out`` [L*P, F] (contiguous)."""
+    p_count, nf = g.shape[0], out.shape[1]
+    unit = {16: torch.complex128, 8: torch.int64}.get(nf * g.element_size())
+    if unit is not None and g.stride(1) == 1 and g.stride(0) == levels * nf:
+        out.view(unit).view(levels, p_count).copy_(g.view(unit).t())
+    else:
+        out.view(levels, p_count, nf).copy_(g.view(p_count, levels, nf).transpose(0, 1))
+
+
+def hash_table_grad(idx: Tensor, w: Tensor, g: Tensor, levels: int, chunk: int, rows: int) -> Tensor:
+    """The table gradient [rows, F] of :meth:`HashEncoding.gather` with ``keep``: for the
+    output gradient g [P, L*F] and the batch's stencils idx, w [P*L, 8] (chunks of ``chunk``
+    points, each level-major), sum over entries of w * g into the rows idx.
+
+    g is first made level-major like the stencils (one transposing copy), then per channel one
+    weighted ``bincount`` over the whole batch (the fastest scatter-add on the CPU here: per
+    4M entries 7.5 ms, against 11.5 for ``index_add_`` per channel and 12 for a ``complex64``
+    ``index_add_`` of two channels at once): F calls in all, where a chunked autograd graph made
+    F per chunk, zeroed and copied a [rows] result for each and summed the chunks' tables."""
+    p_count, nf = g.shape[0], g.shape[1] // levels
+    gl = g.new_empty(p_count * levels, nf)
+    for s in range(0, p_count, chunk):
+        e = min(p_count, s + chunk)
+        _point_to_level_major(g[s:e], gl[s * levels : e * levels], levels)
+    flat = idx.view(-1)
+    weights = torch.empty_like(w)
+    t = g.new_empty(rows, nf)
+    for c in range(nf):
+        torch.mul(gl[:, c : c + 1], w, out=weights)
+        t[:, c] = torch.bincount(flat, weights=weights.view(-1), minlength=rows)
+    return t
+
+
+class _HashGather(torch.autograd.Function):
+    """:meth:`HashEncoding.gather` as a function of the table (positions not differentiated):
+    the stencils of the whole batch are saved, and the backward pass is :func:`hash_table_grad`."""
+
+    @staticmethod
+    def forward(ctx, table: Tensor, xn: Tensor, enc: "HashEncoding") -> Tensor:
+        out, idx, w = enc.gather(xn, table, keep=True)
+        ctx.save_for_backward(idx, w)
+        ctx.levels, ctx.chunk, ctx.rows = enc.levels, enc._chunk_points(), table.shape[0]
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g: Tensor):
+        idx, w = ctx.saved_tensors
+        return hash_table_grad(idx, w, g.contiguous(), ctx.levels, ctx.chunk, ctx.rows), None, None
 
 
 class _TruncExp(torch.autograd.Function):

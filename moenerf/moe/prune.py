@@ -142,8 +142,8 @@ class _RowReads:
     def install(self) -> Callable[[], None]:
         original = self.encoding.corners  # the bound method
 
-        def corners(xn):
-            stencil = original(xn)
+        def corners(xn, *args, **kwargs):
+            stencil = original(xn, *args, **kwargs)
             t0 = time.perf_counter()
             for name, rows in self._rows(stencil).items():
                 self.read[name][rows.reshape(-1).cpu()] = True
