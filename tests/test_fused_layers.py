@@ -126,3 +126,50 @@ def test_positional_encoding_double_angle_error_stays_small_at_high_frequencies(
     for num_freqs in (4, 8):
         out = positional_encoding(x, num_freqs)
         torch.testing.assert_close(out.double(), reference_pe(x.double(), num_freqs), rtol=0.0, atol=5e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("widths,extra", [([32, 64, 16], []), ([32, 64, 64, 3], [16]), ([39, 24, 24, 3], [27]), ([12, 8, 8, 8, 3], [2, 4])])
+def test_mlp_in_row_blocks_matches_the_plain_stack(monkeypatch, dtype, widths, extra):
+    # blocks of 64 rows: 5 blocks and a ragged sixth over 350 rows, forward, no-grad forward and
+    # every gradient (weights and biases summed over the blocks: other orders of the same sums)
+    import moenerf.fields.encoding as encoding
+
+    monkeypatch.setattr(encoding, "_MLP_ROWS", 64)
+    torch.manual_seed(5)
+    m = MLP(widths).to(dtype)
+    tol = F64 if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)  # sums of 350 products
+    x = torch.randn(350, widths[0] - sum(extra), dtype=dtype, requires_grad=True)
+    blocks = [torch.randn(350, e, dtype=dtype) for e in extra]
+    out, ref = m(x, *blocks), plain_mlp(m, torch.cat([x, *blocks], dim=1))
+    torch.testing.assert_close(out, ref, **tol)
+    g = torch.randn_like(out)
+    params = [x, *m.parameters()]
+    for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, **tol)
+    with torch.no_grad():
+        torch.testing.assert_close(m(x, *blocks), ref, **tol)
+    # parameters only (the input needs no gradient), then the input only (frozen layers)
+    xd = x.detach()
+    for a, b in zip(torch.autograd.grad(m(xd, *blocks), list(m.parameters()), g),
+                    torch.autograd.grad(plain_mlp(m, torch.cat([xd, *blocks], 1)), list(m.parameters()), g)):
+        torch.testing.assert_close(a, b, **tol)
+    m.requires_grad_(False)
+    (gx,) = torch.autograd.grad(m(x, *blocks), x, g)
+    (gx_ref,) = torch.autograd.grad(plain_mlp(m, torch.cat([x, *blocks], 1)), x, g)
+    torch.testing.assert_close(gx, gx_ref, **tol)
+
+
+def test_mlp_at_the_default_row_block_size():
+    # more than two default blocks (8192 rows) and a ragged last one, float32
+    torch.manual_seed(6)
+    m = MLP([32, 16, 16, 3])
+    x = torch.randn(20000, 16, requires_grad=True)
+    sh = torch.randn(20000, 16)
+    out, ref = m(x, sh), plain_mlp(m, torch.cat([x, sh], 1))
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    g = torch.randn_like(out)
+    params = [x, *m.parameters()]
+    for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-3)  # sums of 20000 O(1) products, other orders

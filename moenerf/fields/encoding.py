@@ -261,11 +261,21 @@ class MLP(nn.Sequential):
         if torch.is_grad_enabled() and (x.requires_grad or any(t.requires_grad for t in params)):
             return _MLPFunction.apply(x, len(extra), *extra, *params)
         with torch.no_grad():
-            return _mlp_forward(x, extra, params[0::2], params[1::2])[0]
+            return _mlp_forward(x, extra, params[0::2], params[1::2], keep=False)[0]
 
 
-def _mlp_forward(x: Tensor, extra, weights, biases) -> tuple[Tensor, list[Tensor]]:
-    """The stack's output and its hidden activations; the first layer reads [x, *extra] blockwise."""
+# Batches of more than two blocks of _MLP_ROWS rows run layer after layer one block of rows at a
+# time: a block's activations ([8192, 64] float32: 2 MiB) are still in cache when the ReLU, the
+# next layer's matmul, or in the backward pass the bias sum, the weight gradient and the mask
+# read them, where a whole-batch pass reads each [P, 64] tensor back from memory several times.
+_MLP_ROWS = 8192
+
+
+def _mlp_forward(x: Tensor, extra, weights, biases, keep: bool = True) -> tuple[Tensor, list[Tensor]]:
+    """The stack's output and its hidden activations (``keep``; else none are kept); the first
+    layer reads [x, *extra] blockwise.  Row blocks of ``_MLP_ROWS`` for large batches."""
+    if len(weights) > 1 and x.shape[0] > 2 * _MLP_ROWS:
+        return _mlp_forward_rows(x, extra, weights, biases, keep)
     w0, col = weights[0], x.shape[1]
     h = torch.addmm(biases[0], x, w0[:, :col].t())
     for e in extra:
@@ -276,6 +286,107 @@ def _mlp_forward(x: Tensor, extra, weights, biases) -> tuple[Tensor, list[Tensor
         acts.append(h.relu_())
         h = torch.addmm(b, h, w.t())
     return h, acts
+
+
+def _first_layer(h: Tensor, x: Tensor, extra, w0: Tensor, b0: Tensor) -> None:
+    col = x.shape[1]
+    torch.addmm(b0, x, w0[:, :col].t(), out=h)
+    for e in extra:
+        torch.addmm(h, e, w0[:, col : col + e.shape[1]].t(), out=h)
+        col += e.shape[1]
+
+
+def _mlp_forward_rows(x: Tensor, extra, weights, biases, keep: bool) -> tuple[Tensor, list[Tensor]]:
+    """:func:`_mlp_forward` one block of rows at a time (the same products and sums per row)."""
+    p_count, n = x.shape[0], len(weights)
+    if keep:
+        acts = [x.new_empty(p_count, w.shape[0]) for w in weights[:-1]]
+    else:  # one block's scratch per hidden layer
+        acts = [x.new_empty(_MLP_ROWS, w.shape[0]) for w in weights[:-1]]
+    out = x.new_empty(p_count, weights[-1].shape[0])
+    for s in range(0, p_count, _MLP_ROWS):
+        e = min(p_count, s + _MLP_ROWS)
+        rows = slice(s, e) if keep else slice(0, e - s)
+        h = acts[0][rows]
+        _first_layer(h, x[s:e], [b[s:e] for b in extra], weights[0], biases[0])
+        for i in range(1, n):
+            h.relu_()
+            nxt = out[s:e] if i == n - 1 else acts[i][rows]
+            torch.addmm(biases[i], h, weights[i].t(), out=nxt)
+            h = nxt
+    return out, (acts if keep else [])
+
+
+class _GradSum:
+    """A weight gradient g^T a summed over row blocks, in the layout :func:`_weight_grad` picks
+    for the shapes (accumulated as a^T g and transposed once where only the output width is a
+    multiple of 8)."""
+
+    def __init__(self) -> None:
+        self.acc: Tensor | None = None
+        self.transposed = False
+
+    def add(self, g: Tensor, a: Tensor) -> None:
+        if self.acc is None:
+            self.transposed = g.shape[1] % _GEMM_WIDTH == 0 and a.shape[1] % _GEMM_WIDTH != 0
+            self.acc = a.t().mm(g) if self.transposed else g.t().mm(a)
+        elif self.transposed:
+            self.acc.addmm_(a.t(), g)
+        else:
+            self.acc.addmm_(g.t(), a)
+
+    def result(self) -> Tensor:
+        return self.acc.t().contiguous() if self.transposed else self.acc
+
+
+def _mlp_backward_rows(g: Tensor, x: Tensor, extra, acts: list[Tensor], weights, needs, need_x: bool):
+    """:meth:`_MLPFunction.backward` one block of rows at a time: per block the same products
+    as the whole-batch pass; the weight and bias gradients are summed over the blocks."""
+    n, p_count = len(weights), g.shape[0]
+    wsum = [_GradSum() for _ in range(n)]
+    xsums = [_GradSum() for _ in range(1 + len(extra))]
+    bsum: list[Tensor | None] = [None] * n
+    scratch: dict[int, Tensor] = {}
+    w0, col = weights[0], x.shape[1]
+    grad_x = g.new_empty(p_count, col) if need_x else None
+    for s in range(0, p_count, _MLP_ROWS):
+        e = min(p_count, s + _MLP_ROWS)
+        gb = g[s:e]
+        for i in reversed(range(1, n)):
+            a, w = acts[i - 1][s:e], weights[i]
+            if needs[2 * i]:
+                wsum[i].add(gb, a)
+            if needs[2 * i + 1]:
+                bsum[i] = gb.sum(0) if bsum[i] is None else bsum[i].add_(gb.sum(0))
+            if i < n - 1 and acts[i].shape == acts[i - 1].shape:
+                nxt = acts[i][s:e]  # used already: layer i + 1's weight gradient has read it
+            else:
+                width = a.shape[1]
+                if width not in scratch:
+                    scratch[width] = g.new_empty(_MLP_ROWS, width)
+                nxt = scratch[width][: e - s]
+            torch.mm(gb, w, out=nxt)
+            torch.ops.aten.threshold_backward.grad_input(nxt, a, 0, grad_input=nxt)
+            gb = nxt
+        if needs[0]:
+            xsums[0].add(gb, x[s:e])
+            for k, blk in enumerate(extra):
+                xsums[1 + k].add(gb, blk[s:e])
+        if needs[1]:
+            bsum[0] = gb.sum(0) if bsum[0] is None else bsum[0].add_(gb.sum(0))
+        if need_x and col % _GEMM_WIDTH == 0:
+            torch.mm(gb, w0[:, :col], out=grad_x[s:e])
+        elif need_x:
+            grad_x[s:e] = _padded_mm(gb, w0, col)
+    grads: list[Tensor | None] = [None] * (2 * n)
+    for i in range(1, n):
+        grads[2 * i] = wsum[i].result() if needs[2 * i] else None
+        grads[2 * i + 1] = bsum[i]
+    if needs[0]:
+        blocks = [t.result() for t in xsums]
+        grads[0] = torch.cat(blocks, dim=1) if extra else blocks[0]
+    grads[1] = bsum[0]
+    return grad_x, grads
 
 
 class _MLPFunction(torch.autograd.Function):
@@ -304,8 +415,11 @@ class _MLPFunction(torch.autograd.Function):
         saved = ctx.saved_tensors
         x, extra, acts, weights = saved[0], saved[1 : 1 + ne], list(saved[1 + ne : ne + n]), saved[ne + n :]
         needs = ctx.needs_input_grad[2 + ne :]
-        grads: list[Tensor | None] = [None] * (2 * n)
         g = g.contiguous()
+        if n > 1 and g.shape[0] > 2 * _MLP_ROWS:
+            grad_x, grads = _mlp_backward_rows(g, x, extra, acts, weights, needs, ctx.needs_input_grad[0])
+            return (grad_x, None, *([None] * ne), *grads)
+        grads: list[Tensor | None] = [None] * (2 * n)
         for i in reversed(range(1, n)):
             a, w = acts[i - 1], weights[i]
             if needs[2 * i]:
