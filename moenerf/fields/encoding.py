@@ -238,8 +238,11 @@ class MLP(nn.Sequential):
     blocks get no gradient (a view encoding).  Under autograd the stack runs as one function
     (:class:`_MLPFunction`) whose backward pass masks the ReLU gradients in place and writes
     each layer's input gradient over an activation it no longer needs: on the CPU a fresh large
-    tensor costs about as much in page faults as the matmul that fills it.  Same parameters and
-    state dict as the plain ``nn.Sequential`` of ``nn.Linear`` / ``nn.ReLU``, same arithmetic.
+    tensor costs about as much in page faults as the matmul that fills it.  Batches of more than
+    two blocks of ``_MLP_ROWS`` rows run one row block at a time through every layer, forward and
+    backward, so the elementwise passes and the next product read each block from cache.  Same
+    parameters and state dict as the plain ``nn.Sequential`` of ``nn.Linear`` / ``nn.ReLU``,
+    the same products per row (weight and bias gradients summed block by block).
     """
 
     def __init__(self, widths: list[int]) -> None:
