@@ -370,3 +370,26 @@ def test_positions_that_need_a_gradient_take_the_plain_path():
     assert "HashGather" not in type(out.grad_fn).__name__
     out.sum().backward()
     assert x.grad is not None and enc.table.grad is not None
+
+
+def test_int32_hash_terms_and_the_int64_fallback_give_the_same_rows():
+    # primes reduced mod 2^T keep every product in int32 for the defaults; a large level at a
+    # large T (4096 * 2^20 >= 2^31) takes int64 products of the full primes.  Both must index the
+    # same rows as the paper's hash computed in Python integers.
+    for levels, t, n_min, n_max in [(8, 18, 16, 256), (2, 20, 1024, 4096)]:
+        enc = HashEncoding(levels, 1, t, n_min, n_max)
+        mult = enc._constants(torch.device("cpu"), torch.float32)[1]
+        assert mult.dtype == (torch.int32 if (levels, t) == (8, 18) else torch.int64)
+        xn = torch.rand(64, 3) * 2 - 1
+        idx, _ = enc.corners(xn)
+        lvl = levels - 1  # the finest, hashed level
+        assert not enc.dense_levels[lvl]
+        r = enc.level_res[lvl]
+        pos = ((xn.double() + 1) / 2 * torch.tensor(r, dtype=torch.float64))
+        b = torch.minimum(pos.floor(), torch.tensor(r, dtype=torch.float64) - 1).long()
+        got = idx.view(levels, 64, 8)[lvl]
+        for p in range(0, 64, 7):
+            for c, (i, j, k) in enumerate(itertools.product([0, 1], repeat=3)):
+                v = [int(b[p, 0]) + i, int(b[p, 1]) + j, int(b[p, 2]) + k]
+                h = (v[0] * HASH_PRIMES[0] ^ v[1] * HASH_PRIMES[1] ^ v[2] * HASH_PRIMES[2]) % (1 << t)
+                assert int(got[p, c]) == enc.level_offsets[lvl] + h  # integers: exact on purpose

@@ -145,14 +145,22 @@ class HashEncoding(nn.Module):
         key = (device, dtype)
         if key not in self._consts:
             res = torch.tensor(self.level_res, dtype=dtype, device=device)  # [L, 3]
+            # Only the hash's low T bits are kept, and (x * p) mod 2^T = (x * (p mod 2^T)) mod 2^T:
+            # with the primes reduced mod 2^T, every product fits int32 when the largest vertex
+            # coordinate times 2^T does (T = 18 and 256 cells: 2^26), and the terms are computed
+            # in int32 throughout (dense levels' terms are below 2^T anyway); else in int64.
+            table = 1 << self.log2_table_size
+            hashed_max = max([max(r) for r, d in zip(self.level_res, self.dense_levels) if not d], default=0)
+            narrow = hashed_max * (table - 1) < 2**31 and self.table_rows < 2**31
             mult = []
             for lvl, r in enumerate(self.level_res):
                 if self.dense_levels[lvl]:
                     mult.append([1, r[0] + 1, (r[0] + 1) * (r[1] + 1)])
                 else:
-                    mult.append(list(HASH_PRIMES))
-            mult = torch.tensor(mult, dtype=torch.long, device=device)  # [L, 3]
-            offsets = torch.tensor(self.level_offsets, dtype=torch.long, device=device)  # [L]
+                    mult.append([p % table for p in HASH_PRIMES] if narrow else list(HASH_PRIMES))
+            itype = torch.int32 if narrow else torch.long
+            mult = torch.tensor(mult, dtype=itype, device=device)  # [L, 3]
+            offsets = torch.tensor(self.level_offsets, dtype=itype, device=device)  # [L]
             self._consts[key] = (res, mult, offsets)
         return self._consts[key]
 
@@ -176,14 +184,14 @@ class HashEncoding(nn.Module):
         pos = u[None] * res[:, :, None]  # [L, 3, P] in cell units
         base = torch.minimum(pos.floor(), res[:, :, None] - 1.0)  # u = 1 falls in the last cell
         frac = pos - base
-        lo = base.to(torch.long).mul_(mult[:, :, None])  # [L, 3, P]: the lower vertex's term
+        lo = base.to(mult.dtype).mul_(mult[:, :, None])  # [L, 3, P]: the lower vertex's term
         hi = lo + mult[:, :, None]
         table_mask = (1 << self.log2_table_size) - 1
         codes = []
         for code in (lo, hi):
             code[nd:] &= table_mask
             code[:, 0] += offsets[:, None]  # the x term carries the level offset (see __init__)
-            codes.append(code.to(torch.int32))
+            codes.append(code.to(torch.int32))  # (no copy when already int32)
         cx, cy, cz = [(codes[0][:, a], codes[1][:, a]) for a in range(3)]  # [L, P] each
         if out is not None:
             idx = out[0]
