@@ -291,14 +291,6 @@ def _mlp_forward(x: Tensor, extra, weights, biases, keep: bool = True) -> tuple[
     return h, acts
 
 
-def _first_layer(h: Tensor, x: Tensor, extra, w0: Tensor, b0: Tensor) -> None:
-    col = x.shape[1]
-    torch.addmm(b0, x, w0[:, :col].t(), out=h)
-    for e in extra:
-        torch.addmm(h, e, w0[:, col : col + e.shape[1]].t(), out=h)
-        col += e.shape[1]
-
-
 def _mlp_forward_rows(x: Tensor, extra, weights, biases, keep: bool) -> tuple[Tensor, list[Tensor]]:
     """:func:`_mlp_forward` one block of rows at a time (the same products and sums per row)."""
     p_count, n = x.shape[0], len(weights)
@@ -307,17 +299,31 @@ def _mlp_forward_rows(x: Tensor, extra, weights, biases, keep: bool) -> tuple[Te
     else:  # one block's scratch per hidden layer
         acts = [x.new_empty(_MLP_ROWS, w.shape[0]) for w in weights[:-1]]
     out = x.new_empty(p_count, weights[-1].shape[0])
+    xin = x.new_empty(_MLP_ROWS, weights[0].shape[1]) if extra else None
     for s in range(0, p_count, _MLP_ROWS):
         e = min(p_count, s + _MLP_ROWS)
         rows = slice(s, e) if keep else slice(0, e - s)
         h = acts[0][rows]
-        _first_layer(h, x[s:e], [b[s:e] for b in extra], weights[0], biases[0])
+        torch.addmm(biases[0], _block_input(xin, x, extra, s, e), weights[0].t(), out=h)
         for i in range(1, n):
             h.relu_()
             nxt = out[s:e] if i == n - 1 else acts[i][rows]
             torch.addmm(biases[i], h, weights[i].t(), out=nxt)
             h = nxt
     return out, (acts if keep else [])
+
+
+def _block_input(xin: Tensor | None, x: Tensor, extra, s: int, e: int) -> Tensor:
+    """Rows s:e of [x, *extra]: x's own rows, or the blocks side by side in the scratch ``xin``
+    (a block-sized copy, so the first layer is one product with K = all inputs, not one per block)."""
+    if xin is None:
+        return x[s:e]
+    col = x.shape[1]
+    xin[: e - s, :col] = x[s:e]
+    for blk in extra:
+        xin[: e - s, col : col + blk.shape[1]] = blk[s:e]
+        col += blk.shape[1]
+    return xin[: e - s]
 
 
 class _GradSum:
@@ -347,7 +353,7 @@ def _mlp_backward_rows(g: Tensor, x: Tensor, extra, acts: list[Tensor], weights,
     as the whole-batch pass; the weight and bias gradients are summed over the blocks."""
     n, p_count = len(weights), g.shape[0]
     wsum = [_GradSum() for _ in range(n)]
-    xsums = [_GradSum() for _ in range(1 + len(extra))]
+    xin = g.new_empty(_MLP_ROWS, weights[0].shape[1]) if extra and needs[0] else None
     bsum: list[Tensor | None] = [None] * n
     scratch: dict[int, Tensor] = {}
     w0, col = weights[0], x.shape[1]
@@ -372,9 +378,7 @@ def _mlp_backward_rows(g: Tensor, x: Tensor, extra, acts: list[Tensor], weights,
             torch.ops.aten.threshold_backward.grad_input(nxt, a, 0, grad_input=nxt)
             gb = nxt
         if needs[0]:
-            xsums[0].add(gb, x[s:e])
-            for k, blk in enumerate(extra):
-                xsums[1 + k].add(gb, blk[s:e])
+            wsum[0].add(gb, _block_input(xin, x, extra, s, e))
         if needs[1]:
             bsum[0] = gb.sum(0) if bsum[0] is None else bsum[0].add_(gb.sum(0))
         if need_x and col % _GEMM_WIDTH == 0:
@@ -385,9 +389,7 @@ def _mlp_backward_rows(g: Tensor, x: Tensor, extra, acts: list[Tensor], weights,
     for i in range(1, n):
         grads[2 * i] = wsum[i].result() if needs[2 * i] else None
         grads[2 * i + 1] = bsum[i]
-    if needs[0]:
-        blocks = [t.result() for t in xsums]
-        grads[0] = torch.cat(blocks, dim=1) if extra else blocks[0]
+    grads[0] = wsum[0].result() if needs[0] else None
     grads[1] = bsum[0]
     return grad_x, grads
 
