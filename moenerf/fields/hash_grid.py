@@ -161,7 +161,10 @@ class HashEncoding(nn.Module):
             itype = torch.int32 if narrow else torch.long
             mult = torch.tensor(mult, dtype=itype, device=device)  # [L, 3]
             offsets = torch.tensor(self.level_offsets, dtype=itype, device=device)  # [L]
-            self._consts[key] = (res, mult, offsets)
+            # dense levels: the row offset of corner c = 4i + 2j + k from the lower corner's row
+            corner = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.int32)
+            corner_offsets = (corner[None] * mult[: self.num_dense, None, :].to(torch.int32).cpu()).sum(-1)
+            self._consts[key] = (res, mult, offsets, corner_offsets.to(torch.int32).to(device))  # [nd, 8]
         return self._consts[key]
 
     # ---- the encoding --------------------------------------------------------------------------
@@ -176,7 +179,7 @@ class HashEncoding(nn.Module):
         times slower on the CPU); each of the 8 corners is then written in place into its
         column of the [L, P, 8] result, with no transposed copy."""
         dtype = self.table.dtype
-        res, mult, offsets = self._constants(xn.device, dtype)
+        res, mult, offsets, corner_offsets = self._constants(xn.device, dtype)
         p_count, L, nd = xn.shape[0], self.levels, self.num_dense
         xn = xn.to(dtype)
         inside = (xn.abs() <= 1.0 + _INSIDE_EPS).all(dim=-1).to(dtype)
@@ -197,19 +200,18 @@ class HashEncoding(nn.Module):
             idx = out[0]
         else:
             idx = torch.empty(L, p_count, 8, dtype=torch.int32, device=xn.device)
-        for i in (0, 1):
-            for j in (0, 1):
-                xy = torch.empty_like(cx[0])
-                if nd:
-                    torch.add(cx[i][:nd], cy[j][:nd], out=xy[:nd])
-                if nd < L:
-                    torch.bitwise_xor(cx[i][nd:], cy[j][nd:], out=xy[nd:])
-                for k in (0, 1):
-                    col = idx[:, :, 4 * i + 2 * j + k]
-                    if nd:
-                        torch.add(xy[:nd], cz[k][:nd], out=col[:nd])
-                    if nd < L:
-                        torch.bitwise_xor(xy[nd:], cz[k][nd:], out=col[nd:])
+        if nd:
+            # dense levels: corner c's row is the lower corner's plus a fixed offset per level,
+            # one broadcast add over [nd, P, 8] (the same integer sums as x + y + z per corner)
+            first = cx[0][:nd] + cy[0][:nd]
+            first += cz[0][:nd]
+            torch.add(first[:, :, None], corner_offsets[:, None, :], out=idx[:nd])
+        if nd < L:
+            for i in (0, 1):
+                for j in (0, 1):
+                    xy = torch.bitwise_xor(cx[i][nd:], cy[j][nd:])
+                    for k in (0, 1):
+                        torch.bitwise_xor(xy, cz[k][nd:], out=idx[nd:, :, 4 * i + 2 * j + k])
         fy = frac[:, 1] * inside  # the outside mask rides on one axis' weights
         wx, wy, wz = (1.0 - frac[:, 0], frac[:, 0]), (inside - fy, fy), (1.0 - frac[:, 2], frac[:, 2])
         products = [wx[i] * wy[j] for i in (0, 1) for j in (0, 1)]
