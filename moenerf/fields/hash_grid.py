@@ -39,8 +39,8 @@ level-major layout ([L, P, 8], so each level's gathers stay in one table region;
 written in place into its column, 2^21 corner entries at a time), gathered and weighed in one
 ``embedding_bag`` call per chunk of at most ``max_entries`` corner entries (2^24: 262k points at
 8 levels; the longer each level's run of lookups, the faster the gather: 57 against 113 ms per
-262k points for runs of 131k against 4k points), and each chunk's level-major features copied
-straight into their rows of the [P, L*F] output.  When only the table needs a gradient (training:
+262k points for runs of 131k against 4k points, a niced micro-benchmark on a busy machine),
+and each chunk's level-major features copied straight into their rows of the [P, L*F] output.  When only the table needs a gradient (training:
 the positions are data) the encoding is one autograd function (``_HashGather``): the stencils of
 the whole batch are kept and the table gradient is one weighted ``bincount`` per feature over the
 batch (:func:`hash_table_grad`).  Positions that need a gradient take the plain composition
@@ -66,7 +66,8 @@ from moenerf.fields.encoding import MLP, bag_sum, spherical_harmonics, spherical
 HASH_PRIMES = (1, 2654435761, 805459861)
 # Stencils are computed this many corner entries at a time (32768 points at 8 levels): their
 # [L, 3, P] and [L, P] temporaries then stay small enough for the cache, which made the corner
-# arithmetic about 15% faster than at the gather chunk's 2^22 entries.
+# arithmetic about 15% faster than at the gather chunk's 2^22 entries (97 against 118 ms per 262k
+# points, niced micro-benchmark).
 _CORNER_ENTRIES = 1 << 21
 _INSIDE_EPS = 1e-6
 TRUNC_EXP_MAX = 15.0
@@ -176,8 +177,9 @@ class HashEncoding(nn.Module):
 
         The per-axis terms are computed with the points on the innermost axis ([L, 3, P]), so
         each op is one vectorised pass (broadcasting over a trailing axis of size 2 is many
-        times slower on the CPU); each of the 8 corners is then written in place into its
-        column of the [L, P, 8] result, with no transposed copy."""
+        times slower on the CPU); on hashed levels each of the 8 corners is then written in
+        place into its column of the [L, P, 8] result, with no transposed copy, and on dense
+        levels the 8 rows are the lower corner's row plus fixed offsets (one broadcast add)."""
         dtype = self.table.dtype
         res, mult, offsets, corner_offsets = self._constants(xn.device, dtype)
         p_count, L, nd = xn.shape[0], self.levels, self.num_dense
@@ -317,10 +319,11 @@ def hash_table_grad(idx: Tensor, w: Tensor, g: Tensor, levels: int, chunk: int, 
     points, each level-major), sum over entries of w * g into the rows idx.
 
     g is first made level-major like the stencils (one transposing copy), then per channel one
-    weighted ``bincount`` over the whole batch (the fastest scatter-add on the CPU here: per
-    4M entries 7.5 ms, against 11.5 for ``index_add_`` per channel and 12 for a ``complex64``
-    ``index_add_`` of two channels at once): F calls in all, where a chunked autograd graph made
-    F per chunk, zeroed and copied a [rows] result for each and summed the chunks' tables."""
+    weighted ``bincount`` over the whole batch.  It is the fastest scatter-add on the CPU here:
+    per channel and 4M entries 7.5-8.5 ms, against 11.5 for ``index_add_`` and 11.5-13 for a
+    ``complex64`` ``index_add_`` of two channels at once (niced micro-benchmark).  F calls in all,
+    where a chunked autograd graph made F per chunk, zeroed and copied a [rows] result for each
+    and summed the chunks' tables."""
     p_count, nf = g.shape[0], g.shape[1] // levels
     gl = g.new_empty(p_count * levels, nf)
     for s in range(0, p_count, chunk):
