@@ -32,12 +32,14 @@ Exit status of a stage process: 0 done (ran, cached, skipped, cancelled); 2 the 
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import logging
 import os
 import select
 import socket
+import subprocess
 import sys
 import threading
 import uuid
@@ -61,9 +63,6 @@ log = logging.getLogger("service.stage_process")
 def close_server(proc, timeout: float) -> None:
     """End a server child that serves its stdin (the stage server, the plan server): close
     the pipe, wait ``timeout`` s for it to exit, then kill it."""
-    import contextlib
-    import subprocess
-
     with contextlib.suppress(OSError, ValueError):
         proc.stdin.close()
     try:

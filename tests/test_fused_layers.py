@@ -44,18 +44,24 @@ def test_mlp_on_batches_that_take_the_padded_gemm_layouts(dtype, widths, extra):
     # enough rows for the layouts chosen for the BLAS (weight gradients as (a^T g)^T, input
     # gradients over the next multiple of 8 columns of W, or of W padded with zeros)
     torch.manual_seed(3)
-    m = MLP(widths).to(dtype)
-    tol = F64 if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)  # sums of 300 products
-    x = torch.randn(300, widths[0] - sum(extra), dtype=dtype, requires_grad=True)
-    blocks = [torch.randn(300, e, dtype=dtype) for e in extra]
+    _check_against_plain(MLP(widths).to(dtype), 300, widths, extra, dtype)
+
+
+def _check_against_plain(m, rows, widths, extra, dtype):
+    """The MLP's output and every gradient (input, weights, biases) on ``rows`` random rows equal
+    the plain stack's on the concatenated input (float32: sums of a few hundred products).
+    Returns the inputs, the reference output, the output gradient and the tolerance."""
+    tol = F64 if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)
+    x = torch.randn(rows, widths[0] - sum(extra), dtype=dtype, requires_grad=True)
+    blocks = [torch.randn(rows, e, dtype=dtype) for e in extra]
     out, ref = m(x, *blocks), plain_mlp(m, torch.cat([x, *blocks], dim=1))
     torch.testing.assert_close(out, ref, **tol)
     g = torch.randn_like(out)
     params = [x, *m.parameters()]
-    grads, ref_grads = torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)
-    for a, b in zip(grads, ref_grads):
+    for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)):
         assert a.shape == b.shape
         torch.testing.assert_close(a, b, **tol)
+    return x, blocks, ref, g, tol
 
 
 def test_mlp_thin_output_layer_weight_gradient_in_row_blocks():
@@ -138,16 +144,7 @@ def test_mlp_in_row_blocks_matches_the_plain_stack(monkeypatch, dtype, widths, e
     monkeypatch.setattr(encoding, "_MLP_ROWS", 64)
     torch.manual_seed(5)
     m = MLP(widths).to(dtype)
-    tol = F64 if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)  # sums of 350 products
-    x = torch.randn(350, widths[0] - sum(extra), dtype=dtype, requires_grad=True)
-    blocks = [torch.randn(350, e, dtype=dtype) for e in extra]
-    out, ref = m(x, *blocks), plain_mlp(m, torch.cat([x, *blocks], dim=1))
-    torch.testing.assert_close(out, ref, **tol)
-    g = torch.randn_like(out)
-    params = [x, *m.parameters()]
-    for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)):
-        assert a.shape == b.shape
-        torch.testing.assert_close(a, b, **tol)
+    x, blocks, ref, g, tol = _check_against_plain(m, 350, widths, extra, dtype)
     with torch.no_grad():
         torch.testing.assert_close(m(x, *blocks), ref, **tol)
     # parameters only (the input needs no gradient), then the input only (frozen layers)

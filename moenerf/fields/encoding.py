@@ -586,7 +586,7 @@ def row_gather_backward(idx: Tensor, w: Tensor, grads: list[Tensor | None], rows
         narrow = row_gather_backward(idx, w, [g if g is not None and g.shape[1] <= 4 else None for g in grads], rows)
         return [a if a is not None else b for a, b in zip(wide, narrow)]
     flat_idx = idx.reshape(-1)
-    order = None
+    order = weights = None
     out: list[Tensor | None] = []
     for g, n in zip(grads, rows):
         if g is None:
@@ -595,10 +595,14 @@ def row_gather_backward(idx: Tensor, w: Tensor, grads: list[Tensor | None], rows
         g = g.contiguous()
         channels = g.shape[1]
         if channels <= 4:
-            # narrow tables (hash levels): one weighted histogram per channel
+            # narrow tables (hash levels): one weighted histogram per channel, the [Q, K] weights
+            # of each written into one buffer (a fresh one per channel is as large as the stencils)
+            if weights is None or weights.dtype != g.dtype:
+                weights = torch.empty(w.shape, dtype=g.dtype, device=w.device)
             t = g.new_empty(n, channels)
             for c in range(channels):
-                t[:, c] = torch.bincount(flat_idx, weights=(g[:, c : c + 1] * w).reshape(-1), minlength=n)
+                torch.mul(g[:, c : c + 1], w, out=weights)
+                t[:, c] = torch.bincount(flat_idx, weights=weights.view(-1), minlength=n)
             out.append(t)
             continue
         # wide tables (VM planes): sort the indices once, then one fused weighted sum per row

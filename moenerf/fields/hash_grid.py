@@ -61,7 +61,8 @@ from torch.autograd.function import once_differentiable
 from moenerf import cost
 from moenerf.fields import register
 from moenerf.fields.base import Field
-from moenerf.fields.encoding import MLP, bag_sum, spherical_harmonics, spherical_harmonics_dim, weighted_row_gather
+from moenerf.fields.encoding import (MLP, bag_sum, row_gather_backward, spherical_harmonics, spherical_harmonics_dim,
+                                     weighted_row_gather)
 
 HASH_PRIMES = (1, 2654435761, 805459861)
 # Stencils are computed this many corner entries at a time (32768 points at 8 levels): their
@@ -287,6 +288,14 @@ class HashEncoding(nn.Module):
         return self.levels * (cost.trilinear_flops(self.features_per_level) + cost.HASH_FLOPS_PER_LEVEL_OVERHEAD)
 
 
+def _row_unit(point_major: Tensor, levels: int, nf: int) -> torch.dtype | None:
+    """The one-element dtype a row of ``nf`` features moves as (16 bytes: complex128, 8: int64),
+    where ``point_major`` [P, L*F] has dense rows; None: copy feature by feature."""
+    if point_major.stride(1) != 1 or point_major.stride(0) != levels * nf:
+        return None
+    return {16: torch.complex128, 8: torch.int64}.get(nf * point_major.element_size())
+
+
 def _level_to_point_major(feat: Tensor, out: Tensor, levels: int) -> None:
     """Copy level-major features [L*P, F] into point-major rows ``out`` [P, L*F] (a view).
 
@@ -295,8 +304,8 @@ def _level_to_point_major(feat: Tensor, out: Tensor, levels: int) -> None:
     F = 4 float32).  A copy, so the bits are the same whichever way it goes."""
     p_count, nf = out.shape[0], feat.shape[1]
     src = feat.view(levels, p_count, nf)
-    unit = {16: torch.complex128, 8: torch.int64}.get(nf * feat.element_size())
-    if unit is not None and out.stride(1) == 1 and out.stride(0) == levels * nf:
+    unit = _row_unit(out, levels, nf)
+    if unit is not None:
         out.view(unit).copy_(src.view(unit).view(levels, p_count).t())
     else:
         out.view(p_count, levels, nf).copy_(src.transpose(0, 1))
@@ -306,8 +315,8 @@ def _point_to_level_major(g: Tensor, out: Tensor, levels: int) -> None:
     """The reverse of :func:`_level_to_point_major`: point-major g [P, L*F] into level-major
     ``out`` [L*P, F] (contiguous)."""
     p_count, nf = g.shape[0], out.shape[1]
-    unit = {16: torch.complex128, 8: torch.int64}.get(nf * g.element_size())
-    if unit is not None and g.stride(1) == 1 and g.stride(0) == levels * nf:
+    unit = _row_unit(g, levels, nf)
+    if unit is not None:
         out.view(unit).view(levels, p_count).copy_(g.view(unit).t())
     else:
         out.view(levels, p_count, nf).copy_(g.view(p_count, levels, nf).transpose(0, 1))
@@ -329,12 +338,7 @@ def hash_table_grad(idx: Tensor, w: Tensor, g: Tensor, levels: int, chunk: int, 
     for s in range(0, p_count, chunk):
         e = min(p_count, s + chunk)
         _point_to_level_major(g[s:e], gl[s * levels : e * levels], levels)
-    flat = idx.view(-1)
-    weights = torch.empty_like(w)
-    t = g.new_empty(rows, nf)
-    for c in range(nf):
-        torch.mul(gl[:, c : c + 1], w, out=weights)
-        t[:, c] = torch.bincount(flat, weights=weights.view(-1), minlength=rows)
+    (t,) = row_gather_backward(idx, w, [gl], [rows])  # F <= 4: one weighted bincount per channel
     return t
 
 
