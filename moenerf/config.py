@@ -261,7 +261,10 @@ class EvalConfig:
     chunk: rays per render call; write_renders: save PNGs; step_ratio / skip_threshold: as in
     training (the same values give the same sampling); occupancy_resolution: the empty-space grid
     rebuilt from the field before rendering (0: none); lpips_weights: path of the torchvision
-    AlexNet checkpoint (None: the MOENERF_ALEXNET_WEIGHTS variable or the torch hub cache)."""
+    AlexNet checkpoint (None: the MOENERF_ALEXNET_WEIGHTS variable or the torch hub cache);
+    check_views: how many of the evaluated views a field re-renders to check its own report
+    (a mixture's pruned ||w||_0): a spot check, since a second render of every view costs as
+    much as the evaluation's own."""
 
     split: str = option("test", choices=EVAL_SPLITS, doc="the split to evaluate")
     max_images: int = option(0, ge=0, doc="evaluate only the first N views (0: all)")
@@ -272,6 +275,8 @@ class EvalConfig:
     occupancy_resolution: int = option(64, ge=0, doc="voxels per axis of the empty-space grid rebuilt for rendering (0: none)")
     lpips_weights: Optional[str] = option(None, doc="torchvision AlexNet checkpoint for LPIPS")
     extra_images_views: int = option(1, ge=0, doc="views for which the field's extra images are written")
+    check_views: int = option(4, ge=0, doc="evaluated views, spread evenly, that a field renders again to check what it "
+                              "reports (a mixture: its pruned copy must render them identically); 0: no check")
 
     def __post_init__(self) -> None:
         check_fields(self)

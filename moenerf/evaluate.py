@@ -131,7 +131,7 @@ def evaluate_field(
     flops = meter.summary()
     # what the field adds on its own (a mixture: routing shares, pruned ||w||_0): Field.extra_results
     rays = (origins_all[:n_views].reshape(-1, 3).to(device), dirs_all[:n_views].reshape(-1, 3).to(device))
-    field_extra = field.extra_results(rays, settings, occupancy, cfg.chunk, views=views)
+    field_extra = field.extra_results(rays, settings, occupancy, cfg.chunk, views=spread(views, cfg.check_views))
     results: dict[str, Any] = {
         "moenerf_version": moenerf.__version__,
         "evaluated_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -179,6 +179,19 @@ def evaluate_field(
         tmp.write_text(json.dumps(results, indent=2, default=_json_default))
         tmp.replace(out_dir / RESULTS_NAME)
     return results
+
+
+def spread(items: list, count: int) -> list:
+    """``count`` of ``items`` spread evenly from the first to the last (all of them when there
+    are no more than ``count``; none for 0), in their order."""
+    n = len(items)
+    if count <= 0 or n == 0:
+        return []
+    if count >= n:
+        return list(items)
+    if count == 1:
+        return [items[0]]
+    return [items[round(i * (n - 1) / (count - 1))] for i in range(count)]
 
 
 def flops_share_by_part(flops: dict[str, Any]) -> dict[str, float]:

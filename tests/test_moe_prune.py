@@ -202,3 +202,44 @@ def test_pruning_from_recorded_view_renders_equals_pruning_by_its_own_render():
     # the pruned copy renders the views as the evaluator saw them
     for (vo, vd, out), new in zip(views, again()):
         assert torch.equal(out["rgb"], new["rgb"])
+
+
+def test_spread_picks_evenly_from_the_first_to_the_last():
+    from moenerf.evaluate import spread
+
+    items = list(range(10))
+    assert spread(items, 4) == [0, 3, 6, 9]
+    assert spread(items, 2) == [0, 9] and spread(items, 1) == [0]
+    assert spread(items, 0) == [] and spread([], 3) == []
+    assert spread(items, 10) == items and spread(items, 50) == items
+
+
+def _evaluated_mixture(family: str, check_views: int, tmp_path):
+    from moenerf.config import EvalConfig
+    from moenerf.evaluate import evaluate_field
+
+    from scenes import make_scene
+
+    experts = dense_experts() if family == "dense" else family_experts(family)
+    moe = build_moe(experts, MoEConfig(top_k=1, gate={"resolution": 4}))
+    scene = make_scene(n_train=2, n_test=5, size=8)
+    cfg = EvalConfig(write_renders=False, occupancy_resolution=0, check_views=check_views)
+    return evaluate_field(moe, scene, cfg, tmp_path)
+
+
+def test_the_evaluator_checks_pruning_on_a_spot_check_of_its_views(tmp_path):
+    checked = _evaluated_mixture("dense", 2, tmp_path)["moe"]["pruning"]
+    assert checked["verified"] is True and checked["verified_views"] == 2
+    assert checked["nonzero_after"] < checked["nonzero_before"]
+    unchecked = _evaluated_mixture("dense", 0, tmp_path)["moe"]["pruning"]
+    assert unchecked["verified"] is None and unchecked["verified_views"] == 0
+    assert unchecked["nonzero_after"] == checked["nonzero_after"]  # the reads of every view, checked or not
+
+
+def test_the_spot_check_still_catches_a_missed_read_and_undoes_pruning(monkeypatch, tmp_path):
+    from moenerf.moe import prune as prune_module
+
+    monkeypatch.setattr(prune_module, "FAMILY_SHARED_STENCILS", {})  # forget that app_vm reads via density_vm
+    report = _evaluated_mixture("tensorf", 2, tmp_path)["moe"]["pruning"]
+    assert report["verified"] is False and report["verified_views"] == 2
+    assert report["nonzero_after"] == report["nonzero_before"]

@@ -108,8 +108,10 @@ class Field(nn.Module):
     def extra_results(self, rays: tuple[Tensor, Tensor], settings: "RenderSettings", occupancy: Any,
                       chunk: int, views: list | None = None) -> dict[str, Any]:
         """Sections for results.json after the evaluator rendered ``rays`` (origins, directions:
-        [R, 3] each) with ``settings`` and ``occupancy``; ``views``: the same renders view by view,
-        (origins, dirs, ``render_image`` output) each, made under :meth:`evaluation_observer`.  Each key becomes a top-level section,
+        [R, 3] each) with ``settings`` and ``occupancy``; ``views``: a few of the same renders, view
+        by view, (origins, dirs, ``render_image`` output) each, made under :meth:`evaluation_observer`,
+        which the field may render again to check what it reports (the evaluator's spot check,
+        ``EvalConfig.check_views`` of them, spread over the split).  Each key becomes a top-level section,
         except ``metrics``, whose entries join the metrics.  A ``metrics["point_shares"]``
         mapping (sub-model name -> share of the points it evaluated) is what the report plots.
         None by default."""

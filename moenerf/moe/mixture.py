@@ -376,9 +376,11 @@ class MoEField(Field):
 
     def extra_results(self, rays, settings, occupancy, chunk: int, views=None) -> dict[str, Any]:
         """Routing over the evaluated views, and ||w||_0 after pruning the grid entries no routed
-        point of those rays reads (on a copy: pruning is in place).  ``views``: the evaluator's
-        per-view (origins, dirs, render_image output), rendered under :meth:`evaluation_observer`:
-        their reads are what pruning keeps, and the pruned copy must render each view identically."""
+        point of those rays reads (on a copy: pruning is in place).  The reads are what the
+        evaluator's renders under :meth:`evaluation_observer` recorded, every view of them.
+        ``views``: some of those renders (origins, dirs, render_image output), the evaluator's
+        spot check (``EvalConfig.check_views``): the pruned copy must render each identically,
+        else pruning is undone (``verified``: False; None when ``views`` is empty)."""
         import copy
 
         from moenerf.moe.prune import prune_recorded, prune_unread
@@ -393,7 +395,8 @@ class MoEField(Field):
             def render_again():
                 return [render_image(twin, o, d, settings, occupancy, chunk) for o, d, _ in views]
 
-            pruned = prune_recorded(twin, reads, [out for _, _, out in views], render_again, rays[0].shape[0])
+            pruned = prune_recorded(twin, reads, [out for _, _, out in views], render_again if views else None,
+                                    rays[0].shape[0])
         else:
             pruned = prune_unread(twin, rays, settings, occupancy=occupancy, chunk=chunk)
         shares = {f"expert{i}": s for i, s in enumerate(routing["share_per_expert"])}

@@ -25,7 +25,9 @@ What is pruned, by encoding type (a registry: a new encoding adds one tracker), 
 * any other module with parameters is left whole and listed under ``not_pruned``.
 
 A second render of the same rays checks the claim (``verify``): if any output moved, every
-pruned tensor is restored and the report says ``verified: False``.
+pruned tensor is restored and the report says ``verified: False``.  The evaluator renders
+only a few of its views again (``EvalConfig.check_views``, ``verified_views`` in the report):
+a second render of every view would cost as much as the evaluation.
 
 Renders agree only under the same occupancy grid: pass the one the evaluation uses, or
 ``occupancy_resolution`` to build it the evaluator's way from ``skip_density`` (V_D, which
@@ -293,8 +295,9 @@ def prune_recorded(
     """Zero every grid entry of ``moe`` that ``recorder`` (recorded on ``moe``: see
     :meth:`ReadRecorder.moved_to`) did not see read while ``reference`` was rendered, and
     return the report of :func:`prune_unread`.  ``render_again()`` renders the same rays the
-    same way (a list of render_image outputs, as ``reference``): if any output moved, every
-    pruned tensor is restored and ``verified`` is False; None skips the check."""
+    same way (a list of render_image outputs, as ``reference``, which may be a few of the
+    recorded renders: a spot check): if any output moved, every pruned tensor is restored and
+    ``verified`` is False; None skips the check (``verified``: None)."""
     trackers, not_pruned = recorder.trackers, recorder.not_pruned
     for i, expert in enumerate(getattr(moe, "experts", [])):
         for reader, source in FAMILY_SHARED_STENCILS.get(expert.family, ()):
@@ -328,6 +331,7 @@ def prune_recorded(
         "grids": grids,
         "not_pruned": not_pruned,
         "verified": verified,
+        "verified_views": len(reference) if render_again is not None else 0,  # renders compared (all rays: 1)
         "convention": (
             "grid entries (dense vertices, VM plane/line rows, hash-table rows) not read by any routed point "
             "of these rays are zeroed; MLPs and the density filter V_D are kept whole; modules listed in "
