@@ -26,6 +26,11 @@ from pipelines.stages import (
     register_stage,
 )
 
+# The equal-time run's last chunk aims this much past the CPU seconds it has left: a step's CPU
+# seconds vary by ~10% from chunk to chunk, and a chunk that falls short by a few steps costs a
+# whole chunk's fixed part (a resume, a checkpoint, the validation render) for those steps.
+LAST_CHUNK_MARGIN = 1.1
+
 
 @register_stage("scene")
 def scene_stage(ctx: StageContext) -> dict[str, Any]:
@@ -221,12 +226,7 @@ def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
     field, _ = load_checkpoint(ctx.file(_baseline_dep(ctx), "checkpoint"))  # train_field resumes the state in the stage folder
     res = None
     while curve[-1]["cpu_seconds"] < budget["cpu_seconds"]:
-        remaining = budget["cpu_seconds"] - curve[-1]["cpu_seconds"]
-        chunk = every
-        if len(curve) > 1:  # the last chunk stops near the budget instead of overshooting by a chunk
-            per_step = (curve[-1]["cpu_seconds"] - curve[-2]["cpu_seconds"]) / max(1, curve[-1]["step"] - curve[-2]["step"])
-            chunk = max(1, min(every, math.ceil(remaining / max(per_step, 1e-9))))
-        target = step + chunk
+        target = step + next_chunk(curve, budget["cpu_seconds"], every)
         # lr_decay ** (step / steps) with lr_decay' = lr_decay ** (target / base_steps): the LR at
         # every step is lr_decay ** (step / base_steps), the baseline's own per-step decay, so the
         # chunks join into one run
@@ -253,6 +253,18 @@ def equal_time_stage(ctx: StageContext) -> dict[str, Any]:
     out["budget"] = budget
     ctx.log_artifact(curve_path)
     return out
+
+
+def next_chunk(curve: list[dict[str, Any]], budget_cpu: float, every: int) -> int:
+    """Steps of the equal-time run's next chunk: ``every``, or, when less than a chunk's CPU
+    seconds are left (at the last chunk's cost per step), the steps that reach the budget
+    with :data:`LAST_CHUNK_MARGIN` to spare, so the run ends near it rather than a chunk past
+    it or a few steps short."""
+    if len(curve) < 2:
+        return every
+    remaining = budget_cpu - curve[-1]["cpu_seconds"]
+    per_step = (curve[-1]["cpu_seconds"] - curve[-2]["cpu_seconds"]) / max(1, curve[-1]["step"] - curve[-2]["step"])
+    return max(1, min(every, math.ceil(LAST_CHUNK_MARGIN * remaining / max(per_step, 1e-9))))
 
 
 def _baseline_dep(ctx: StageContext) -> str:

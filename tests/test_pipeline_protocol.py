@@ -111,6 +111,18 @@ def test_time_to_match_reads_the_equal_time_curve():
     assert never["matched"] is False and never["budget_cpu_seconds"] == 250.0
 
 
+def test_the_equal_time_runs_last_chunk_aims_a_little_past_the_budget():
+    from pipelines.train_stages import LAST_CHUNK_MARGIN, next_chunk
+
+    curve = [{"step": 0, "cpu_seconds": 100.0}, {"step": 100, "cpu_seconds": 110.0}]  # 0.1 s a step
+    assert next_chunk(curve[:1], 500.0, 100) == 100  # no cost per step known yet: a whole chunk
+    assert next_chunk(curve, 500.0, 100) == 100  # far from the budget: a whole chunk
+    # 4.1 s left: 41 steps at the last chunk's cost, 10% more to spare (a step's cost varies), never past a chunk
+    assert next_chunk(curve, 114.1, 100) == math.ceil(LAST_CHUNK_MARGIN * 41) == 46
+    assert next_chunk(curve, 119.5, 100) == 100
+    assert next_chunk(curve, 110.0, 100) == 1  # at the budget already: the loop stops before asking
+
+
 # ---- the plan -------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def tiny():
