@@ -102,60 +102,90 @@ def _stage_in_worker(spec: dict[str, Any], inputs: dict[str, dict[str, Any]], wo
         raise _WorkerStageError(exc.stage, f"{type(cause).__name__}: {str(cause).splitlines()[0] if str(cause) else ''}") from None
 
 
-def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path, tracking, cache: bool, jobs: int, threads: int,
-                  on_done, board=None) -> None:
-    """Run the plan's stages on ``jobs`` worker processes, each stage as soon as its inputs are
-    done.  Each stage gets ``threads`` torch threads (0: the cores this process may use, divided
+def _ready() -> None:
+    """The task that starts a worker (its initializer warms it up)."""
+
+
+class StagePool:
+    """The ``jobs`` worker processes of one pipeline, started when this is made: they import
+    and warm up (:func:`_warm_worker`, ~8 s on two cores) while the parent does its own
+    start-up (the MLflow run: ~5-9 s on a new tracking database), not after it.  ``queue``:
+    the workers' progress queue (``with_queue``: a board shows it), else None.  A context
+    manager: leaving it waits for the workers to end."""
+
+    def __init__(self, jobs: int, with_queue: bool) -> None:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        ctx = mp.get_context(MP_START_METHOD)
+        self.jobs = jobs
+        self.queue = ctx.Queue() if with_queue else None
+        self.pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                                           initargs=(self.queue, MP_START_METHOD != "fork", os.getpid()))
+        # the pool starts a worker for each task no idle worker takes: a no-op each starts them all now
+        for _ in range(jobs):
+            self.pool.submit(_ready)
+
+    def __enter__(self) -> "StagePool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.pool.shutdown(wait=True)
+        if self.queue is not None:
+            self.queue.close()
+
+
+def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path, tracking, cache: bool, workers: StagePool,
+                  threads: int, on_done, board=None) -> None:
+    """Run the plan's stages on the ``workers``, each stage as soon as its inputs are done.
+    Each stage gets ``threads`` torch threads (0: the cores this process may use, divided
     among the workers), the same for every stage, so the stages' CPU seconds stay comparable.
-    ``board``: where the workers' progress is shown (``on_done`` prints above it)."""
+    ``board``: where the workers' progress is shown (``on_done`` prints above it); it needs a
+    pool made ``with_queue``."""
     import concurrent.futures as cf
-    import multiprocessing as mp
 
     from pipelines.stages import StageFailed
 
+    jobs, pool, queue = workers.jobs, workers.pool, workers.queue
+    if board is not None and queue is None:
+        raise ValueError("a progress board needs a StagePool made with_queue=True")
     per_stage = threads or max(1, len(os.sched_getaffinity(0)) // jobs)
     pending = list(plan.stages)
     order = {s.name: i for i, s in enumerate(plan.stages)}
     running: dict[Any, tuple[Any, float]] = {}
-    ctx = mp.get_context(MP_START_METHOD)
-    queue = ctx.Queue() if board is not None else None
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                                initargs=(queue, MP_START_METHOD != "fork", os.getpid())) as pool:
-        try:
-            while pending or running:
-                ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),
-                               key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind in _REVERSED else order[s.name]))
-                for spec in ready[: jobs - len(running)]:
-                    pending.remove(spec)
-                    d = spec.to_dict()
-                    d["runtime"] = {**d.get("runtime", {}), "threads": per_stage}
-                    fut = pool.submit(_stage_in_worker, d, {n: outputs[n] for n in spec.deps}, str(workdir), tracking, cache,
-                                      order[spec.name] + 1, len(plan.stages))
-                    running[fut] = (spec, time.perf_counter())
-                if not running:
-                    raise RuntimeError(f"stages {[s.name for s in pending]} wait for inputs that no stage produces")
-                done, _ = cf.wait(running, timeout=POLL_S if board is not None else None, return_when=cf.FIRST_COMPLETED)
-                if board is not None:
-                    board.drain(queue)
-                for fut in done:
-                    spec, t0 = running.pop(fut)
-                    try:
-                        out = fut.result()
-                    except _WorkerStageError as exc:
-                        raise StageFailed(exc.stage, RuntimeError(exc.text)) from None
-                    outputs[spec.name] = out
-                    if board is not None:
-                        board.finish(queue, spec.name)  # its start shown; later events of it dropped
-                        with board.above():
-                            on_done(spec.name, out, time.perf_counter() - t0)
-                    else:
-                        on_done(spec.name, out, time.perf_counter() - t0)
-        except BaseException:
-            for fut in running:
-                fut.cancel()
-            raise
-        finally:
+    try:
+        while pending or running:
+            ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),
+                           key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind in _REVERSED else order[s.name]))
+            for spec in ready[: jobs - len(running)]:
+                pending.remove(spec)
+                d = spec.to_dict()
+                d["runtime"] = {**d.get("runtime", {}), "threads": per_stage}
+                fut = pool.submit(_stage_in_worker, d, {n: outputs[n] for n in spec.deps}, str(workdir), tracking, cache,
+                                  order[spec.name] + 1, len(plan.stages))
+                running[fut] = (spec, time.perf_counter())
+            if not running:
+                raise RuntimeError(f"stages {[s.name for s in pending]} wait for inputs that no stage produces")
+            done, _ = cf.wait(running, timeout=POLL_S if board is not None else None, return_when=cf.FIRST_COMPLETED)
             if board is not None:
-                board.close()
-    if queue is not None:
-        queue.close()
+                board.drain(queue)
+            for fut in done:
+                spec, t0 = running.pop(fut)
+                try:
+                    out = fut.result()
+                except _WorkerStageError as exc:
+                    raise StageFailed(exc.stage, RuntimeError(exc.text)) from None
+                outputs[spec.name] = out
+                if board is not None:
+                    board.finish(queue, spec.name)  # its start shown; later events of it dropped
+                    with board.above():
+                        on_done(spec.name, out, time.perf_counter() - t0)
+                else:
+                    on_done(spec.name, out, time.perf_counter() - t0)
+    except BaseException:
+        for fut in running:
+            fut.cancel()
+        raise
+    finally:
+        if board is not None:
+            board.close()

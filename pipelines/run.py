@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from pipelines.config import ConfigValidationError, validate
-from pipelines.executor import _run_parallel
+from pipelines.executor import StagePool, _run_parallel
 from pipelines.graph import Plan, build_plan
 
 SWEEP_RUN_ENV = "MOENERF_SWEEP_RUN_ID"
@@ -225,37 +225,42 @@ def run_pipeline(cfg: dict[str, Any], workdir: str | Path | None = None, *, pare
     parent = parent_run_id or os.environ.get(SWEEP_RUN_ENV) or None
     name = run_name or f"pipeline:{plan.meta['name']}"
     say = echo or (lambda s: None)
-    t0 = time.perf_counter()
-    run_id = start_pipeline_run(cfg, plan, tracking, parent_run_id=parent, run_name=name, extra_artifacts=extra_artifacts)
-    stage_tracking = {**tracking, "parent_run_id": run_id} if tracking else None
-    if run_id:
-        from pipelines.links import start_lines
-        from pipelines.tracking import Tracker
-
-        for line in start_lines(tracking, Tracker(tracking).experiment_id, run_id):
-            say(line)
     outputs: dict[str, dict[str, Any]] = {}
     jobs = int(cfg.get("jobs") or 1)
     # stage-by-stage progress on stderr: one line for one stage at a time, a line per running stage with jobs > 1
     show = echo is not None if report_progress is None else report_progress
     reporter = progress.default_reporter(show, bool(cfg.get("progress"))) if jobs <= 1 else None
-    try:
-        if jobs > 1:
-            _run_parallel(plan, outputs, workdir, stage_tracking, bool(cfg.get("cache", True)), jobs, int(cfg.get("threads", 0)),
-                          lambda name, out, secs: (say(_stage_line(name, out, secs)), record_stage(tracking, run_id, name, out)),
-                          board=progress.default_board(show, bool(cfg.get("progress"))))
-        else:
-            for index, spec in enumerate(plan.stages, 1):
-                t_stage = time.perf_counter()
-                with progress.stage(reporter, index, len(plan.stages), spec):
-                    out = run_stage(spec, {d: outputs[d] for d in spec.deps}, workdir, stage_tracking, cache=bool(cfg.get("cache", True)))
-                outputs[spec.name] = out
-                say(_stage_line(spec.name, out, time.perf_counter() - t_stage))
-                record_stage(tracking, run_id, spec.name, out)
-    except BaseException as exc:
-        with contextlib.suppress(Exception):
-            finish_pipeline_run(tracking, run_id, workdir, outputs, error=exc)
-        raise
+    board = progress.default_board(show, bool(cfg.get("progress"))) if jobs > 1 else None
+    # with jobs > 1 the workers start first: they warm up while the MLflow run is made
+    with StagePool(jobs, board is not None) if jobs > 1 else contextlib.nullcontext() as workers:
+        t0 = time.perf_counter()
+        run_id = start_pipeline_run(cfg, plan, tracking, parent_run_id=parent, run_name=name, extra_artifacts=extra_artifacts)
+        stage_tracking = {**tracking, "parent_run_id": run_id} if tracking else None
+        if run_id:
+            from pipelines.links import start_lines
+            from pipelines.tracking import Tracker
+
+            for line in start_lines(tracking, Tracker(tracking).experiment_id, run_id):
+                say(line)
+        try:
+            if jobs > 1:
+                _run_parallel(plan, outputs, workdir, stage_tracking, bool(cfg.get("cache", True)), workers,
+                              int(cfg.get("threads", 0)),
+                              lambda name, out, secs: (say(_stage_line(name, out, secs)), record_stage(tracking, run_id, name, out)),
+                              board=board)
+            else:
+                for index, spec in enumerate(plan.stages, 1):
+                    t_stage = time.perf_counter()
+                    with progress.stage(reporter, index, len(plan.stages), spec):
+                        out = run_stage(spec, {d: outputs[d] for d in spec.deps}, workdir, stage_tracking,
+                                        cache=bool(cfg.get("cache", True)))
+                    outputs[spec.name] = out
+                    say(_stage_line(spec.name, out, time.perf_counter() - t_stage))
+                    record_stage(tracking, run_id, spec.name, out)
+        except BaseException as exc:
+            with contextlib.suppress(Exception):
+                finish_pipeline_run(tracking, run_id, workdir, outputs, error=exc)
+            raise
     seconds = time.perf_counter() - t0
     finish_pipeline_run(tracking, run_id, workdir, outputs, seconds=seconds)
     return pipeline_summary(plan, outputs, workdir, run_id=run_id, run_name=name, parent_run_id=parent, tracking=tracking,

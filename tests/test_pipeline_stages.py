@@ -202,6 +202,26 @@ def test_stages_on_two_worker_processes_give_the_same_pipeline(base_cfg, tmp_pat
     assert info.value.stage == "control/restart"
 
 
+@pytest.mark.parametrize("method", ["fork", pytest.param("spawn", marks=pytest.mark.slow)])
+def test_the_stage_pool_starts_its_workers_when_made(method, monkeypatch):
+    """So they warm up while the parent makes its MLflow run (spawn: the pipeline's; fork: fake stages')."""
+    import pipelines.executor as executor
+
+    monkeypatch.setattr(executor, "MP_START_METHOD", method)
+    before = {p.pid for p in mp.active_children()}
+    with executor.StagePool(2, with_queue=False) as workers:
+        started = {p.pid for p in mp.active_children()} - before  # no stage submitted yet
+        assert len(started) == 2 and workers.queue is None
+        assert workers.pool.submit(_pid).result(timeout=120) in started  # the stages run on those workers
+    assert not started & {p.pid for p in mp.active_children()}  # leaving the pool ends them
+
+
+def _pid() -> int:
+    import os
+
+    return os.getpid()
+
+
 def test_the_workers_training_steps_reach_the_parents_stderr(base_cfg, tmp_path, fake_stages, monkeypatch, capsys):
     import pipelines.executor as executor
 
