@@ -68,20 +68,22 @@ class OccupancyGrid:
         lin = (torch.arange(r, dtype=torch.float32) + 0.5) / r
         lo, hi = self.aabb[0].cpu(), self.aabb[1].cpu()
         centres = lo + torch.stack(torch.meshgrid(lin, lin, lin, indexing="ij"), dim=-1).reshape(-1, 3) * (hi - lo)
-        keep = torch.ones(centres.shape[0], dtype=torch.bool)
-        seen = torch.zeros(centres.shape[0], dtype=torch.int32)
+        alive = torch.arange(centres.shape[0])  # the voxels no view has carved yet: only those are projected
+        seen = torch.zeros(centres.shape[0], dtype=torch.int32)  # (of a carved voxel: no longer counted, not needed)
         w2c = torch.linalg.inv(c2w.double()).float()
         flat_cover = cover.reshape(n, -1)
         for i in range(n):  # one view at a time: memory stays O(voxels)
-            cam = centres @ w2c[i, :3, :3].T + w2c[i, :3, 3]
+            cam = centres[alive] @ w2c[i, :3, :3].T + w2c[i, :3, 3]
             z = -cam[:, 2]  # OpenGL: the camera looks down -z
             inv_z = 1.0 / z.clamp(min=1e-6)
             u = focal * cam[:, 0] * inv_z + cx
             v = -focal * cam[:, 1] * inv_z + cy
             inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
             pix = v.long().clamp(0, h - 1) * w + u.long().clamp(0, w - 1)
-            keep &= ~(inside & ~flat_cover[i][pix])
-            seen += inside
+            seen[alive] += inside
+            alive = alive[~(inside & ~flat_cover[i][pix])]
+        keep = torch.zeros(centres.shape[0], dtype=torch.bool)
+        keep[alive] = True
         if min_seen > 0:
             keep &= seen >= min_seen * n
         carved = keep.reshape(1, 1, r, r, r).float()
