@@ -21,11 +21,14 @@ class OccupancyGrid:
 
     def query(self, x: Tensor) -> Tensor:
         """[P, 3] world points -> [P] bool (nearest voxel; points outside the box are empty)."""
+        r = self.resolution
         lo, hi = self.aabb[0].to(x.dtype), self.aabb[1].to(x.dtype)
         u = (x - lo) / (hi - lo)
-        inside = ((u >= 0) & (u <= 1)).all(dim=-1)
-        idx = (u * self.resolution).long().clamp(0, self.resolution - 1)
-        flat = (idx[:, 0] * self.resolution + idx[:, 1]) * self.resolution + idx[:, 2]
+        # per axis, not .all(dim=-1): a reduction over a dimension of 3 costs more than the rest of the query
+        ok = (u >= 0) & (u <= 1)
+        inside = ok[:, 0] & ok[:, 1] & ok[:, 2]
+        idx = (u * r).to(torch.int32).clamp_(0, r - 1)  # (a point far outside wraps, but is not inside)
+        flat = (idx[:, 0] * r + idx[:, 1]) * r + idx[:, 2]
         return self.occupied.reshape(-1)[flat] & inside
 
     @torch.no_grad()

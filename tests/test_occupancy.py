@@ -31,6 +31,31 @@ def test_points_outside_the_box_are_empty_and_state_round_trips():
     assert torch.equal(grid.query(pts), again.query(pts))  # booleans from a state round trip: exact
 
 
+def test_a_query_reads_the_voxel_of_each_point_on_faces_and_far_outside_too():
+    aabb = torch.tensor([[-1.3, -1.2, -1.1], [1.2, 1.3, 1.4]])
+    r = 8
+    grid = OccupancyGrid(aabb, r)
+    grid.occupied = torch.rand(r, r, r, generator=torch.Generator().manual_seed(0)) > 0.5
+    x = torch.rand(2000, 3, generator=torch.Generator().manual_seed(1)) * 3.2 - 1.6
+    x[:8] = aabb[1]  # the upper faces are inside: the last voxel
+    x[8:16] = aabb[0]
+    x[16, 0], x[17, 1], x[18, 2] = float("nan"), 1e12, -1e12
+    want = []
+    for p in x.tolist():  # one point at a time: the voxel that holds it, empty outside the box
+        u = [(p[a] - float(aabb[0, a])) / (float(aabb[1, a]) - float(aabb[0, a])) for a in range(3)]
+        if not all(0.0 <= v <= 1.0 for v in u):
+            want.append(False)
+            continue
+        i, j, k = (min(int(v * r), r - 1) for v in u)
+        want.append(bool(grid.occupied[i, j, k]))
+    got = grid.query(x)
+    # a point within float rounding of a voxel face may fall either side (float32 here, float64 above)
+    u = (x - aabb[0]) / (aabb[1] - aabb[0]) * r
+    near_face = ((u - u.round()).abs() < 1e-4).any(dim=-1)
+    assert torch.equal(got[~near_face], torch.tensor(want)[~near_face])
+    assert bool(got[:8].eq(grid.occupied[-1, -1, -1]).all()) and not bool(got[16:19].any())
+
+
 def test_carving_empties_what_any_view_sees_as_background():
     from scenes import make_scene
 
