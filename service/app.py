@@ -21,7 +21,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 
 from service.api.docs import install_docs
-from service.api.routes import router, submit_limiter
+from service.api.routes import router, submit_queue
 from service.api.schemas import HealthOut
 from service.auth import TokenRegistry, local_token, parse_tokens
 from service.middleware import BodySizeLimit, validation_error
@@ -90,7 +90,7 @@ def create_app(
         app.state.store = store
         app.state.tokens = TokenRegistry(pairs or [local_token(settings.state_dir)])
         app.state.planner = planner or make_planner(settings)
-        app.state.submit_limiter = submit_limiter(settings.db_url)
+        app.state.submit_queue = submit_queue(settings.db_url)
         threading.Thread(target=app.state.planner.prewarm, name="moenerf-prewarm", daemon=True).start()
         loop = executor = None
         chosen = dispatcher

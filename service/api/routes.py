@@ -1,21 +1,20 @@
 """Routes: jobs, sweeps, scenes.  Every route here needs a bearer token (see service.auth).
 
 Reads are plain ``def`` (FastAPI's thread pool).  Submissions are planned and stored off
-the event loop too, but in a queue of their own (:func:`_in_submit_queue`): first come,
-first served, one at a time on SQLite.  Planning is CPU-bound Python under one GIL, so
-forty pool threads planning at once only take turns (each answer waits for all of them,
-and the GIL favours no one: the slowest waited several times the mean) while their SQLite
-writes contend for the one write lock; in a queue each answer waits for the submissions
-ahead of it only.
+the event loop too, but in a queue of their own (:mod:`service.api.submit_queue`): first
+come, first served, in batches, one batch at a time on SQLite.  Planning is CPU-bound
+Python under one GIL, so forty pool threads planning at once only take turns (each answer
+waits for all of them, and the GIL favours no one: the slowest waited several times the
+mean) while their SQLite writes contend for the one write lock; in a queue each answer
+waits for the submissions ahead of it only, and a batch of them is one transaction.
 """
 
 from __future__ import annotations
 
-import functools
 import re
+from dataclasses import dataclass
 from typing import Annotated, Any
 
-import anyio
 from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
 
 from service.api.schemas import (
@@ -31,11 +30,12 @@ from service.api.schemas import (
     SweepRequest,
     ValidationErrorOut,
 )
+from service.api.submit_queue import SubmitQueue
 from service.api.views import job_out, job_summary, sweep_out
 from service.auth import Principal, require_principal
 from service.limits import check_body
 from service.planning import RequestInvalid, fingerprint
-from service.store import Conflict, IdempotencyConflict, Job, NotFound
+from service.store import Conflict, IdempotencyConflict, Job, NewSubmission, NotFound, Submission
 
 router = APIRouter(dependencies=[Depends(require_principal)])
 Caller = Annotated[Principal, Depends(require_principal)]
@@ -84,23 +84,30 @@ def _idempotency_key(value: str | None) -> str | None:
     return value
 
 
-def submit_limiter(db_url: str) -> anyio.CapacityLimiter:
-    """The submission queue's width: 1 on SQLite (one writer at a time anyway), a few on a
-    server database whose round trips a second submission can overlap."""
-    return anyio.CapacityLimiter(1 if db_url.startswith("sqlite") else 4)
+@dataclass
+class _Queued:
+    """A submission in the queue: checked on the event loop, its plan sent ahead (``ticket``)."""
+
+    request: Request
+    caller: Principal
+    kind: str  # "job" or "sweep"
+    data: dict[str, Any]
+    key: str | None
+    ticket: Any
 
 
-async def _in_submit_queue(request: Request, fn, *args: Any) -> Any:
-    """Run ``fn(*args)`` in a worker thread behind the app's submission limiter (FIFO)."""
-    return await anyio.to_thread.run_sync(functools.partial(fn, *args), limiter=request.app.state.submit_limiter)
+def submit_queue(db_url: str) -> SubmitQueue:
+    """The submission queue: one writer on SQLite (one write lock anyway), a few on a server
+    database, whose round trips overlap."""
+    return SubmitQueue(_store_submissions, writers=1 if db_url.startswith("sqlite") else 4)
 
 
 def _checked(request: Request, method: str, data: dict[str, Any]) -> Any:
     """On the event loop, as the request arrives: the body's depth and strings first
     (everything after may recurse or store them), then the plan is sent ahead to the plan
     server (``Planner.prefetch``; None in process), so it is ready, or nearly, when the
-    submission reaches the head of the store's queue.  An idempotent retry's plan is sent
-    too and not used: the server has cores to spare, this queue has not."""
+    submission's batch is stored.  An idempotent retry's plan is sent too and not used: the
+    server has cores to spare, this queue has not."""
     try:
         check_body(data)
     except RequestInvalid as exc:
@@ -108,30 +115,62 @@ def _checked(request: Request, method: str, data: dict[str, Any]) -> Any:
     return request.app.state.planner.prefetch(method, data)
 
 
-def _submit(request: Request, response: Response, caller: Principal, kind: str, data: dict[str, Any],
-            key: str | None, ticket: Any) -> Any:
-    """Shared by jobs and sweeps (``data`` checked by :func:`_checked`): replay an idempotent
-    retry, else take the plan (422 on a bad request) and store atomically; the runner is
-    told about new work."""
-    ctx = request.app.state
-    fp = fingerprint(kind, data)
-    try:
-        replay = ctx.store.replay(caller.owner_hash, key, fp) if key else None
-        if replay is None:
-            try:
-                jobs = ctx.planner.resolve("plan_sweep" if kind == "sweep" else "plan_job", data, ticket)
-            except RequestInvalid as exc:
-                raise _invalid(exc) from None
-            replay = ctx.store.submit(owner_hash=caller.owner_hash, owner_name=caller.name, jobs=jobs,
-                                      idempotency_key=key, fingerprint=fp,
-                                      sweep_request=data if kind == "sweep" else None)
-    except IdempotencyConflict:
-        raise _invalid(RequestInvalid("Idempotency-Key", "was used before with a different request"), "header") from None
-    if replay.created:
+def _store_submissions(batch: list[_Queued]) -> list[Any]:
+    """One batch of the queue, in its worker thread, in order: each submission's answer (a
+    Response) or the exception its request raises.  First every Idempotency-Key's earlier
+    submission, in one read (a retry is never planned); then the plans of the new ones (a
+    refused one is its own 422); then the new ones in one transaction, each in a savepoint
+    of its own (``JobStore.submit_many``); the runner is told about new work once."""
+    ctx = batch[0].request.app.state
+    prints = [fingerprint(q.kind, q.data) for q in batch]
+    outcomes: list[Any] = ctx.store.replays([(q.caller.owner_hash, q.key, fp) if q.key else None
+                                             for q, fp in zip(batch, prints)])
+    new: list[tuple[int, NewSubmission]] = []
+    for index, (q, fp) in enumerate(zip(batch, prints)):
+        if outcomes[index] is not None:
+            continue
+        try:
+            jobs = ctx.planner.resolve("plan_sweep" if q.kind == "sweep" else "plan_job", q.data, q.ticket)
+        except Exception as exc:  # noqa: BLE001 - this request's 422 (RequestInvalid) or 500, no other's
+            outcomes[index] = exc
+            continue
+        new.append((index, NewSubmission(owner_hash=q.caller.owner_hash, owner_name=q.caller.name, jobs=jobs,
+                                         idempotency_key=q.key, fingerprint=fp,
+                                         sweep_request=q.data if q.kind == "sweep" else None)))
+    if new:
+        for (index, _), outcome in zip(new, ctx.store.submit_many([sub for _, sub in new])):
+            outcomes[index] = outcome
+    if any(isinstance(outcome, Submission) and outcome.created for outcome in outcomes):
         ctx.runner.submitted()
-    else:
-        response.headers["Idempotent-Replayed"] = "true"
-    return replay
+    return [_answer(q, outcome) for q, outcome in zip(batch, outcomes)]
+
+
+def _answer(q: _Queued, outcome: Any) -> Any:
+    """A stored submission's answer: ``202 Accepted``, the job or sweep as JSON, serialised
+    once by pydantic (in the queue's thread, not on the event loop: returned as a model,
+    FastAPI would dump it, validate the dump against the response model and serialise it
+    again, ~1 ms a job).  A refusal or error: the exception its request raises."""
+    if isinstance(outcome, RequestInvalid):
+        return _invalid(outcome)
+    if isinstance(outcome, IdempotencyConflict):
+        return _invalid(RequestInvalid("Idempotency-Key", "was used before with a different request"), "header")
+    if isinstance(outcome, Exception):
+        return outcome
+    try:
+        store = q.request.app.state.store
+        headers = {} if outcome.created else {"Idempotent-Replayed": "true"}
+        if q.kind == "sweep":
+            headers["Location"] = f"/sweeps/{outcome.sweep_id}"
+            model = sweep_out(store.get_sweep(outcome.sweep_id, q.caller.owner_hash))
+        else:
+            # a new job's records came back from the insert; a replayed one is read (as plain records too)
+            job = outcome.jobs[0] if outcome.jobs else store.get_job_record(outcome.job_ids[0], q.caller.owner_hash)
+            headers["Location"] = f"/jobs/{job.id}"
+            model = job_out(q.request, job)
+        return Response(model.model_dump_json(), status_code=status.HTTP_202_ACCEPTED, media_type="application/json",
+                        headers=headers)
+    except Exception as exc:  # noqa: BLE001 - this request's 500, no other's
+        return exc
 
 
 # ---- jobs -----------------------------------------------------------------------------------------
@@ -142,7 +181,6 @@ def _submit(request: Request, response: Response, caller: Principal, kind: str, 
 async def submit_job(
     body: JobRequest,
     request: Request,
-    response: Response,
     caller: Caller,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=255)] = None,
 ) -> Response:
@@ -154,24 +192,7 @@ async def submit_job(
     key = _idempotency_key(idempotency_key)
     data = body.model_dump(exclude_none=True)
     ticket = _checked(request, "plan_job", data)
-    return await _in_submit_queue(request, _submit_job, request, response, caller, data, key, ticket)
-
-
-def _submit_job(request: Request, response: Response, caller: Principal, data: dict[str, Any], key: str | None,
-                ticket: Any) -> Response:
-    replay = _submit(request, response, caller, "job", data, key, ticket)
-    # a new job's records came back from the insert; a replayed one is read (as plain records too)
-    job = replay.jobs[0] if replay.jobs else request.app.state.store.get_job_record(replay.job_ids[0], caller.owner_hash)
-    response.headers["Location"] = f"/jobs/{job.id}"
-    return _answer(job_out(request, job), response, status.HTTP_202_ACCEPTED)
-
-
-def _answer(model: Any, response: Response, status_code: int) -> Response:
-    """``model`` as the JSON response, serialised once by pydantic (in this thread, not on the
-    event loop) with the headers set on ``response``: returned as a model, FastAPI would dump
-    it, validate the dump against the response model and serialise it again (~1 ms a job)."""
-    headers = {k: v for k, v in response.headers.items() if k.lower() != "content-length"}
-    return Response(model.model_dump_json(), status_code=status_code, media_type="application/json", headers=headers)
+    return await request.app.state.submit_queue.put(_Queued(request, caller, "job", data, key, ticket))
 
 
 @router.get("/jobs", response_model=JobList, responses={**E401, **E422_QUERY}, summary="List your jobs")
@@ -233,7 +254,6 @@ def job_log(job_id: str, request: Request, caller: Caller,
 async def submit_sweep(
     body: SweepRequest,
     request: Request,
-    response: Response,
     caller: Caller,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=255)] = None,
 ) -> Response:
@@ -242,15 +262,7 @@ async def submit_sweep(
     key = _idempotency_key(idempotency_key)
     data = body.model_dump(exclude_none=True)
     ticket = _checked(request, "plan_sweep", data)
-    return await _in_submit_queue(request, _submit_sweep, request, response, caller, data, key, ticket)
-
-
-def _submit_sweep(request: Request, response: Response, caller: Principal, data: dict[str, Any],
-                  key: str | None, ticket: Any) -> Response:
-    replay = _submit(request, response, caller, "sweep", data, key, ticket)
-    response.headers["Location"] = f"/sweeps/{replay.sweep_id}"
-    return _answer(sweep_out(request.app.state.store.get_sweep(replay.sweep_id, caller.owner_hash)), response,
-                   status.HTTP_202_ACCEPTED)
+    return await request.app.state.submit_queue.put(_Queued(request, caller, "sweep", data, key, ticket))
 
 
 @router.get("/sweeps/{sweep_id}", response_model=SweepOut, responses={**E401, **E404_SWEEP},

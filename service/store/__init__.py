@@ -25,6 +25,7 @@ from service.store.values import (
     IdempotencyConflict,
     NewJob,
     NewStage,
+    NewSubmission,
     NotFound,
     StartDecision,
     Submission,
@@ -37,4 +38,4 @@ class JobStore(SubmissionsMixin, OutboxMixin, StagesMixin, LogsMixin):
 
 
 __all__ = ["ACTIVE", "TERMINAL", "Conflict", "IdempotencyConflict", "Job", "JobState", "JobStore", "LogLine",
-           "NewJob", "NewStage", "NotFound", "Stage", "StageState", "StartDecision", "Submission", "Sweep"]
+           "NewJob", "NewStage", "NewSubmission", "NotFound", "Stage", "StageState", "StartDecision", "Submission", "Sweep"]

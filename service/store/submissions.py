@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import json
 import uuid
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from types import SimpleNamespace
 from typing import Any
 
@@ -14,8 +15,9 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import selectinload
 
 from service.store.base import StoreBase
+from service.store.engine import is_transient
 from service.store.models import TERMINAL, IdempotencyKey, Job, JobState, Stage, StageState, Sweep, utcnow
-from service.store.values import Conflict, IdempotencyConflict, NewJob, NotFound, Submission
+from service.store.values import Conflict, IdempotencyConflict, NewJob, NewSubmission, NotFound, Submission
 
 
 class _Record(SimpleNamespace):
@@ -91,6 +93,72 @@ _STAGE_COLUMNS = ("job_id", "position", "name", "kind", "key", "deps", "spec", "
 _KEY_COLUMNS = ("owner_hash", "key", "fingerprint", "job_id", "sweep_id", "created_at")
 
 
+class _Rows:
+    """One submission's rows, ready to insert (ids and timestamps are set here), and the job
+    records its answer is built from."""
+
+    def __init__(self, sub: NewSubmission, inserts: dict[str, _Insert]):
+        self.sub = sub
+        self.sweep_id = str(uuid.uuid4()) if sub.sweep_request is not None else None
+        self.job_ids = [str(uuid.uuid4()) for _ in sub.jobs]
+        self.now = now = utcnow()
+        # a config or spec given as text only stays text where the insert writes text as it is
+        text_config, text_spec = inserts["job"].takes_text, inserts["stage"].takes_text
+        self.jobs: list[dict[str, Any]] = []
+        self.stages: list[list[dict[str, Any]]] = []
+        for index, (job_id, new) in enumerate(zip(self.job_ids, sub.jobs)):
+            self.jobs.append({
+                "id": job_id, "owner_hash": sub.owner_hash, "owner_name": sub.owner_name, "name": new.name,
+                "sweep_id": self.sweep_id, "sweep_index": index if self.sweep_id else None,
+                "state": JobState.queued.value, "request": new.request, "overrides": list(new.overrides),
+                "config": new.config if new.config is not None or text_config else new.config_value(),
+                "plan_meta": new.plan_meta, "round": 0, "created_at": now,
+            })
+            self.stages.append([{"job_id": job_id, "position": i, "name": st.name, "kind": st.kind, "key": st.key,
+                                 "deps": list(st.deps),
+                                 "spec": st.spec if st.spec is not None or text_spec else st.spec_value(),
+                                 "state": StageState.pending.value, "attempts": 0}
+                                for i, st in enumerate(new.stages)])
+
+    def insert(self, conn: Connection, inserts: dict[str, _Insert]) -> None:
+        sub = self.sub
+        if sub.idempotency_key:  # first: a used key fails before the big rows are written
+            inserts["key"].run(conn, [{"owner_hash": sub.owner_hash, "key": sub.idempotency_key,
+                                       "fingerprint": sub.fingerprint, "job_id": None if self.sweep_id else self.job_ids[0],
+                                       "sweep_id": self.sweep_id, "created_at": self.now}])
+        if self.sweep_id:
+            conn.execute(insert(Sweep.__table__).values(id=self.sweep_id, owner_hash=sub.owner_hash,
+                                                        owner_name=sub.owner_name, request=sub.sweep_request,
+                                                        created_at=self.now))
+        inserts["job"].run(conn, self.jobs, [{"config": new.config_json} if new.config_json else {} for new in sub.jobs])
+        stage_rows = [row for rows in self.stages for row in rows]
+        if stage_rows:
+            inserts["stage"].run(conn, stage_rows, [{"spec": st.spec_json} if st.spec_json else {}
+                                                    for new in sub.jobs for st in new.stages])
+
+    def submission(self) -> Submission:
+        records = [_record(Job, row, {"config": new.config_json} if row["config"] is None and new.config_json else None,
+                           stages=[_record(Stage, st, {"spec": spec.spec_json} if st["spec"] is None and spec.spec_json
+                                           else None)
+                                   for st, spec in zip(stages, new.stages)])
+                   for row, stages, new in zip(self.jobs, self.stages, self.sub.jobs)]
+        return Submission(created=True, job_ids=self.job_ids, sweep_id=self.sweep_id, jobs=records)
+
+
+@contextmanager
+def _savepoint(conn: Connection) -> Iterator[None]:
+    """A savepoint as driver SQL (SQLAlchemy's ``begin_nested`` cost four times as much): the
+    block's writes are rolled back to it, and its exception raised, when it fails."""
+    conn.exec_driver_sql("SAVEPOINT submission")
+    try:
+        yield
+    except BaseException:
+        conn.exec_driver_sql("ROLLBACK TO SAVEPOINT submission")
+        conn.exec_driver_sql("RELEASE SAVEPOINT submission")
+        raise
+    conn.exec_driver_sql("RELEASE SAVEPOINT submission")
+
+
 class SubmissionsMixin(StoreBase):
 
     def submit(
@@ -103,61 +171,58 @@ class SubmissionsMixin(StoreBase):
         fingerprint: str = "",
         sweep_request: dict[str, Any] | None = None,
     ) -> Submission:
-        """Persist one job (or a sweep of jobs) atomically; a known Idempotency-Key replays.
+        """Persist one job (or a sweep of jobs) atomically; a known Idempotency-Key replays
+        (:meth:`submit_many` of one submission; its error raised)."""
+        (outcome,) = self._submit_all([NewSubmission(owner_hash, owner_name, list(jobs), idempotency_key, fingerprint,
+                                                     sweep_request)])
+        if isinstance(outcome, Exception):
+            raise outcome
+        return outcome
+
+    def submit_many(self, submissions: Sequence[NewSubmission]) -> list[Submission | Exception]:
+        """Persist several submissions in one transaction (one commit: a group commit), each
+        in a savepoint of its own, in order.  Each gets its own outcome: its ``Submission``
+        (created, or the earlier one its used Idempotency-Key replays), or the exception that
+        refused it (``IdempotencyConflict``, a database error), whose rows are rolled back to
+        its savepoint while the others stay.  A transient lock failure retries the whole
+        transaction; any other failure of the transaction itself raises (nothing is stored).
 
         The rows go in as a few INSERTs run as driver SQL (:class:`_Insert`; the ORM's unit of
         work spent ~10 ms on a job's 17 stages, SQLAlchemy's Core ~1 ms more than the driver),
-        the idempotency key in the same transaction: a second submission
-        under a used key fails on its primary key and replays the first.  A created
-        submission carries its job records (``Submission.jobs``: plain objects with the
-        attributes ``get_job`` would read back), so the API answers without reading them."""
-        sweep_id = str(uuid.uuid4()) if sweep_request is not None else None
-        job_ids = [str(uuid.uuid4()) for _ in jobs]
-        now = utcnow()
-        job_rows: list[dict[str, Any]] = []
-        stage_rows: list[dict[str, Any]] = []
-        per_job: list[list[dict[str, Any]]] = []
+        the idempotency key first: a second submission under a used key fails on its primary
+        key and replays the first.  A created submission carries its job records
+        (``Submission.jobs``: plain objects with the attributes ``get_job`` would read back), so
+        the API answers without reading them."""
+        return self._submit_all(submissions)
+
+    def _submit_all(self, submissions: Sequence[NewSubmission]) -> list[Submission | Exception]:
         inserts = self._inserts()
-        # a config or spec given as text only stays text where the insert writes text as it is
-        text_config, text_spec = inserts["job"].takes_text, inserts["stage"].takes_text
-        for index, (job_id, new) in enumerate(zip(job_ids, jobs)):
-            job_rows.append({
-                "id": job_id, "owner_hash": owner_hash, "owner_name": owner_name, "name": new.name,
-                "sweep_id": sweep_id, "sweep_index": index if sweep_id else None, "state": JobState.queued.value,
-                "request": new.request, "overrides": list(new.overrides),
-                "config": new.config if new.config is not None or text_config else new.config_value(),
-                "plan_meta": new.plan_meta, "round": 0, "created_at": now,
-            })
-            per_job.append([{"job_id": job_id, "position": i, "name": st.name, "kind": st.kind, "key": st.key,
-                             "deps": list(st.deps), "spec": st.spec if st.spec is not None or text_spec else st.spec_value(),
-                             "state": StageState.pending.value, "attempts": 0}
-                            for i, st in enumerate(new.stages)])
-            stage_rows += per_job[-1]
-        try:
-            with self.writing() as s:
-                if idempotency_key:  # first: a used key fails before the big rows are written
-                    inserts["key"].run(s, [{"owner_hash": owner_hash, "key": idempotency_key, "fingerprint": fingerprint,
-                                            "job_id": None if sweep_id else job_ids[0], "sweep_id": sweep_id,
-                                            "created_at": now}])
-                if sweep_id:
-                    s.execute(insert(Sweep.__table__).values(id=sweep_id, owner_hash=owner_hash, owner_name=owner_name,
-                                                             request=sweep_request, created_at=now))
-                inserts["job"].run(s, job_rows, [{"config": new.config_json} if new.config_json else {} for new in jobs])
-                if stage_rows:
-                    inserts["stage"].run(s, stage_rows, [{"spec": st.spec_json} if st.spec_json else {}
-                                                         for new in jobs for st in new.stages])
-        except IntegrityError:
-            # the key was used before (or a concurrent retry with it committed first): its submission
-            if idempotency_key:
-                existing = self.replay(owner_hash, idempotency_key, fingerprint)
-                if existing is not None:
-                    return existing
-            raise
-        records = [_record(Job, row, {"config": new.config_json} if row["config"] is None and new.config_json else None,
-                           stages=[_record(Stage, st, {"spec": spec.spec_json} if st["spec"] is None and spec.spec_json else None)
-                                   for st, spec in zip(stages, new.stages)])
-                   for row, stages, new in zip(job_rows, per_job, jobs)]
-        return Submission(created=True, job_ids=job_ids, sweep_id=sweep_id, jobs=records)
+        prepared = [_Rows(sub, inserts) for sub in submissions]  # built before the write lock is taken
+        outcomes: list[Submission | Exception] = []
+        with self.writing() as conn:
+            for sub, rows in zip(submissions, prepared):
+                try:
+                    with _savepoint(conn):
+                        rows.insert(conn, inserts)
+                except Exception as exc:  # noqa: BLE001 - this submission's outcome, not the others'
+                    if is_transient(exc):
+                        raise  # the whole transaction is retried
+                    outcomes.append(self._after_refusal(conn, sub, exc))
+                else:
+                    outcomes.append(rows.submission())
+        return outcomes
+
+    def _after_refusal(self, conn: Connection, sub: NewSubmission, exc: Exception) -> Submission | Exception:
+        """A used key fails on its primary key (an earlier or concurrent submission with it,
+        or one before it in the same batch): that submission, or the conflict."""
+        if isinstance(exc, IntegrityError) and sub.idempotency_key:
+            try:
+                existing = self._replay_in(conn, sub.owner_hash, sub.idempotency_key, sub.fingerprint)
+            except IdempotencyConflict as conflict:
+                return conflict
+            if existing is not None:
+                return existing
+        return exc
 
     def _inserts(self) -> dict[str, _Insert]:
         inserts = getattr(self, "_compiled_inserts", None)
@@ -173,16 +238,33 @@ class SubmissionsMixin(StoreBase):
     def replay(self, owner_hash: str, key: str, fingerprint: str) -> Submission | None:
         """The earlier submission under this Idempotency-Key, if any (IdempotencyConflict when
         the key came with another request)."""
-        with self.reading_rows() as s:  # driver SQL: SQLAlchemy's statement handling cost more than the query
-            row = s.exec_driver_sql(self._key_lookup(), self._key_params(owner_hash, key)).first()
-            if row is None:
-                return None
-            if row.fingerprint != fingerprint:
-                raise IdempotencyConflict(key)
-            if row.sweep_id:
-                ids = s.scalars(select(Job.id).where(Job.sweep_id == row.sweep_id).order_by(Job.sweep_index)).all()
-                return Submission(created=False, job_ids=list(ids), sweep_id=row.sweep_id)
-            return Submission(created=False, job_ids=[row.job_id])
+        with self.reading_rows() as conn:
+            return self._replay_in(conn, owner_hash, key, fingerprint)
+
+    def replays(self, keys: Sequence[tuple[str, str, str] | None]) -> list[Submission | IdempotencyConflict | None]:
+        """:meth:`replay` of each ``(owner_hash, key, fingerprint)`` in one read transaction; the
+        conflict is returned, not raised (one key's conflict is no other's), and None (no key)
+        gives None."""
+        out: list[Submission | IdempotencyConflict | None] = []
+        with self.reading_rows() as conn:
+            for item in keys:
+                try:
+                    out.append(None if item is None else self._replay_in(conn, *item))
+                except IdempotencyConflict as conflict:
+                    out.append(conflict)
+        return out
+
+    def _replay_in(self, conn: Connection, owner_hash: str, key: str, fingerprint: str) -> Submission | None:
+        # driver SQL: SQLAlchemy's statement handling cost more than the query
+        row = conn.exec_driver_sql(self._key_lookup(), self._key_params(owner_hash, key)).first()
+        if row is None:
+            return None
+        if row.fingerprint != fingerprint:
+            raise IdempotencyConflict(key)
+        if row.sweep_id:
+            ids = conn.scalars(select(Job.id).where(Job.sweep_id == row.sweep_id).order_by(Job.sweep_index)).all()
+            return Submission(created=False, job_ids=list(ids), sweep_id=row.sweep_id)
+        return Submission(created=False, job_ids=[row.job_id])
 
     def _key_lookup(self) -> str:
         """The key's SELECT as the dialect's SQL, compiled once (its columns are plain strings:

@@ -35,6 +35,18 @@ class NewJob:
         return self.config if self.config is not None else json.loads(self.config_json)
 
 @dataclass
+class NewSubmission:
+    """What ``JobStore.submit_many`` stores: one job, or a sweep's jobs (``sweep_request`` set),
+    and the Idempotency-Key it came with (``fingerprint``: of the request, ``planning.fingerprint``)."""
+
+    owner_hash: str
+    owner_name: str
+    jobs: list[NewJob]
+    idempotency_key: str | None = None
+    fingerprint: str = ""
+    sweep_request: dict[str, Any] | None = None
+
+@dataclass
 class Submission:
     created: bool
     job_ids: list[str]
