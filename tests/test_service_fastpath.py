@@ -326,6 +326,14 @@ def _compare_inserts(url: str) -> None:
         read = store.get_job(job_id)
         assert [s.spec for s in read.stages] == [st.spec for st in new.stages]
         assert read.config == new.config and read.request == new.request and read.overrides == new.overrides
+        # the retry's read-back (driver SQL, JSON decoded on first read) = the ORM's, every column
+        store.finish_stage(job_id, "s0", {"cached": False, "training": {"steps": 3}}, "run-0")  # outputs, times
+        read, record = store.get_job(job_id), store.get_job_record(job_id, "o" * 64)
+        columns = lambda model: [attr.key for attr in model.__mapper__.column_attrs]  # noqa: E731
+        assert {c: getattr(record, c) for c in columns(Job)} == {c: getattr(read, c) for c in columns(Job)}
+        assert [{c: getattr(st, c) for c in columns(Stage)} for st in record.stages] == \
+            [{c: getattr(st, c) for c in columns(Stage)} for st in read.stages]
+        assert record.stages[0].finished_at.tzinfo is not None and record.stages[0].outputs["training"] == {"steps": 3}
         # a used key still replays through the driver SQL's IntegrityError
         again = store.submit(owner_hash="o" * 64, owner_name="alice", jobs=[new], idempotency_key="key-1", fingerprint="f")
         assert not again.created and again.job_ids == [job_id]

@@ -87,6 +87,50 @@ class _Insert:
         conn.exec_driver_sql(self.sql, processed if len(processed) > 1 else processed[0])
 
 
+class _Select:
+    """A SELECT of a model's every column where the given columns equal the given values,
+    compiled once per dialect and run as driver SQL: each row a plain record (:class:`_Record`)
+    with each value through its column type's result processor, as SQLAlchemy would read it,
+    except that JSON the driver gives as text (SQLite) stays text until its attribute is
+    first read: an idempotent retry's answer reads a few of the columns and none of the
+    config's and specs' ~17 kB of JSON."""
+
+    def __init__(self, model: type, where: tuple[str, ...], dialect: Dialect, order_by: str | None = None):
+        table = model.__table__
+        query = select(table).where(*(table.c[name] == bindparam(name) for name in where))
+        if order_by:
+            query = query.order_by(table.c[order_by])
+        compiled = query.compile(dialect=dialect)
+        self.sql, self.positional = compiled.string, compiled.positiontup
+        self.names = tuple(column.key for column in table.columns)
+        if self.names != tuple(attr.key for attr in model.__mapper__.column_attrs):  # attributes are columns
+            raise ValueError(f"{model.__name__}: attributes and columns differ")
+        self.procs = [column.type._cached_result_processor(dialect, None) for column in table.columns]
+        # JSON text: a column SQLAlchemy decodes itself (no processor: the driver decodes it)
+        self.texts = {name for name, column, proc in zip(self.names, table.columns, self.procs)
+                      if isinstance(column.type, JSON) and proc is not None}
+
+    def _run(self, conn: Connection, params: dict[str, Any]) -> Any:
+        args = params if self.positional is None else tuple(params[name] for name in self.positional)
+        return conn.exec_driver_sql(self.sql, args)
+
+    def _record(self, row: Any) -> _Record:
+        values, texts = {}, {}
+        for name, proc, value in zip(self.names, self.procs, row):
+            if name in self.texts and value is not None:
+                texts[name] = value
+            else:
+                values[name] = value if proc is None or value is None else proc(value)
+        return _Record(**values, _texts=texts)
+
+    def first(self, conn: Connection, **params: Any) -> _Record | None:
+        row = self._run(conn, params).first()
+        return None if row is None else self._record(row)
+
+    def all(self, conn: Connection, **params: Any) -> list[_Record]:
+        return [self._record(row) for row in self._run(conn, params).all()]
+
+
 _JOB_COLUMNS = ("id", "owner_hash", "owner_name", "name", "sweep_id", "sweep_index", "state", "request", "overrides",
                 "config", "plan_meta", "round", "created_at")
 _STAGE_COLUMNS = ("job_id", "position", "name", "kind", "key", "deps", "spec", "state", "attempts")
@@ -297,18 +341,31 @@ class SubmissionsMixin(StoreBase):
 
     def get_job_record(self, job_id: str, owner_hash: str | None = None) -> SimpleNamespace:
         """``get_job``'s job as a plain record (every column attribute, ``stages`` in position
-        order), read with two Core SELECTs: what an idempotent retry answers with, at a third
-        of the ORM's cost (its identity map, instrumented attributes and selectin loading)."""
-        jobs, stages = Job.__table__, Stage.__table__
-        with self.reading_rows() as s:
-            query = select(jobs).where(jobs.c.id == job_id)
-            if owner_hash is not None:
-                query = query.where(jobs.c.owner_hash == owner_hash)
-            row = s.execute(query).first()
-            if row is None:
+        order), read with two SELECTs as driver SQL (:class:`_Select`): what an idempotent
+        retry answers with, at a sixth of the ORM's cost (its identity map, instrumented
+        attributes and selectin loading) and a third of SQLAlchemy Core's (its statement
+        handling, and decoding the config and stage specs, which the answer never shows)."""
+        selects = self._selects()
+        with self.reading_rows() as conn:
+            if owner_hash is None:
+                job = selects["job"].first(conn, id=job_id)
+            else:
+                job = selects["owned job"].first(conn, id=job_id, owner_hash=owner_hash)
+            if job is None:
                 raise NotFound(job_id)
-            rows = s.execute(select(stages).where(stages.c.job_id == job_id).order_by(stages.c.position)).all()
-        return SimpleNamespace(**row._asdict(), stages=[SimpleNamespace(**r._asdict()) for r in rows])
+            job.stages = selects["stages"].all(conn, job_id=job_id)
+        return job
+
+    def _selects(self) -> dict[str, _Select]:
+        selects = getattr(self, "_compiled_selects", None)
+        if selects is None:
+            dialect = self.engine.dialect
+            selects = self._compiled_selects = {
+                "job": _Select(Job, ("id",), dialect),
+                "owned job": _Select(Job, ("id", "owner_hash"), dialect),
+                "stages": _Select(Stage, ("job_id",), dialect, order_by="position"),
+            }
+        return selects
 
     def list_jobs(
         self, owner_hash: str, state: str | None = None, limit: int = 50, offset: int = 0
