@@ -110,12 +110,17 @@ BEARER = HTTPBearer(auto_error=False, scheme_name="bearer",
                     description="a token of MOENERF_API_TOKENS (embedded mode: the file .moenerf-service/api-token)")
 
 
+def authenticate(request: Request) -> Principal | None:
+    """The caller its bearer token names, if any."""
+    registry: TokenRegistry = request.app.state.tokens
+    token = bearer_token(request)
+    return registry.authenticate(token) if token else None
+
+
 async def require_principal(request: Request, _declared: HTTPAuthorizationCredentials | None = Depends(BEARER)) -> Principal:
     """FastAPI dependency: the caller, or 401.  (``_declared`` puts the bearer scheme in the
     OpenAPI document, so /docs's Authorize button works; the header is parsed here.)"""
-    registry: TokenRegistry = request.app.state.tokens
-    token = bearer_token(request)
-    principal = registry.authenticate(token) if token else None
+    principal = authenticate(request)
     if principal is None:
         raise HTTPException(
             status_code=status.HTTP_401_UNAUTHORIZED,

@@ -217,3 +217,70 @@ def test_a_batch_over_http_gives_each_submission_its_own_answer_in_order(tmp_pat
         assert sweep.headers["Location"] == f"/sweeps/{sweep.json()['id']}"
         stored = [earlier["id"], hold.json()["id"], a.json()["id"], *[j["id"] for j in sweep.json()["jobs"]], b.json()["id"]]
         assert _in_order(store, token_hash(TOKEN), "id") == stored
+
+
+# ---- POST /jobs's plain-request shortcut (service.api.routes._PlainSubmitRoute) ----------------------
+
+BODIES = [  # (body, headers, plain?): plain requests (the endpoint answers, 202 or its own 422), and the rest
+    (b'{"overrides": ["fake.experts=2", "seed=1"], "name": "plain"}', {}, True),
+    (b'{"overrides": ["seed=2"]}', {"Idempotency-Key": "k-plain"}, True),
+    (b'{"config": {"seed": 3}, "dataset": null}', {}, True),
+    (b'{"overrides": ["scene=bogus"]}', {}, True),  # the planner's 422
+    (b'{"overrides": ["seed=10"]}', {"Idempotency-Key": "has space"}, True),  # the endpoint's 422
+    (b'{"overrides": ["seed=11"]}', {"Idempotency-Key": ""}, True),
+    (b'{"overrides": ["seed=4"]}', {"Content-Type": "application/json; charset=utf-8"}, False),
+    (b'{"overrides": ["seed=5"]}', {"Content-Type": "text/plain"}, False),
+    (b'{"overrides": ["seed=6"]}', {"Content-Type": ""}, False),
+    (b'', {}, False),
+    (b'{"overrides": ["seed=7"', {}, False),
+    (b'\xff\xfe{}', {}, False),
+    (b'[1, 2]', {}, False),
+    (b'{"overrides": "seed=8"}', {}, False),
+    (b'{"overrides": ["' + b"x" * 600 + b'"]}', {}, True),  # the body check's 422
+    (b'{"bogus": 1}', {}, False),
+    (b'{"name": "\\ud800"}', {}, False),
+    (b'{"overrides": ["seed=9"]}', {"Idempotency-Key": "x" * 256}, False),
+    (b'{"overrides": ["seed=12"]}', {"Authorization": "Bearer wrong-token-0000000"}, False),
+    (b'{"overrides": ["seed=13"]}', {"Authorization": f"Basic {TOKEN}"}, False),
+    (b'{"overrides": ["seed=14"]}', {"Authorization": ""}, False),
+]
+
+
+def _answers(tmp_path, name, shortcut: bool, monkeypatch) -> list[tuple]:
+    """Every body of BODIES sent to a fresh app: (status, headers that matter, JSON without ids
+    and times), and whether the shortcut took it."""
+    from service.api import routes
+
+    taken = []
+    plain = routes._plain_submission
+
+    async def spy(request):
+        args = await plain(request) if shortcut else None
+        taken.append(args is not None)
+        return args
+
+    monkeypatch.setattr(routes, "_plain_submission", spy)
+    settings = Settings(state_dir=tmp_path / name, data_root=tmp_path / "data", api_tokens=f"alice:{TOKEN}")
+    app = create_app(settings, planner=FakePlanner(settings), embedded_worker=False)
+    out = []
+    with TestClient(app) as client:
+        for body, headers, _ in BODIES:
+            sent = {"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json", **headers}
+            r = client.post("/jobs", content=body, headers={k: v for k, v in sent.items() if v != ""})
+            answer = r.json()
+            if r.status_code == 202:
+                answer = {k: v for k, v in answer.items() if k not in ("id", "created_at", "links")}
+            out.append((r.status_code, r.headers.get("www-authenticate"), r.headers.get("idempotent-replayed"),
+                        r.headers.get("content-type"), answer))
+    return out, taken
+
+
+def test_the_shortcut_answers_what_fastapi_answers_and_takes_only_plain_requests(tmp_path, monkeypatch):
+    fast, taken = _answers(tmp_path, "fast", True, monkeypatch)
+    slow, never = _answers(tmp_path, "slow", False, monkeypatch)
+    assert fast == slow
+    assert not any(never)
+    assert taken == [plain for *_, plain in BODIES]
+    statuses = [status for status, *_ in fast]
+    assert statuses[:3] == [202] * 3 and statuses.count(401) == 3 and statuses.count(422) >= 10
+    assert fast[-1][1] == "Bearer"

@@ -11,11 +11,15 @@ waits for the submissions ahead of it only, and a batch of them is one transacti
 
 from __future__ import annotations
 
+import json
 import re
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
+from fastapi.routing import APIRoute
+from pydantic import ValidationError
 
 from service.api.schemas import (
     ErrorOut,
@@ -32,7 +36,7 @@ from service.api.schemas import (
 )
 from service.api.submit_queue import SubmitQueue
 from service.api.views import job_out, job_summary, sweep_out
-from service.auth import Principal, require_principal
+from service.auth import Principal, authenticate, require_principal
 from service.limits import check_body
 from service.planning import RequestInvalid, fingerprint
 from service.store import Conflict, IdempotencyConflict, Job, NewSubmission, NotFound, Submission
@@ -173,11 +177,49 @@ def _answer(q: _Queued, outcome: Any) -> Any:
         return exc
 
 
+class _PlainSubmitRoute(APIRoute):
+    """``POST /jobs``: a plain request -- a valid bearer token, at most one Idempotency-Key of
+    at most 255 characters, a ``Content-Type: application/json`` body that the schema takes --
+    goes straight to the endpoint; any other takes FastAPI's own handler, which answers it
+    as before (the 401, the 422 naming the field).  The route, its parameters and so the
+    OpenAPI document are FastAPI's.  FastAPI's dependency solving and parameter handling
+    were about a third of the event loop's CPU per submission (cProfile, 2026-12-23); the
+    shortcut does what they do for a plain request: the token's check, the header's, the
+    body's JSON and its validation by the schema."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        framework = super().get_route_handler()
+        endpoint = self.endpoint
+
+        async def handler(request: Request) -> Response:
+            plain = await _plain_submission(request)
+            if plain is None:
+                return await framework(request)
+            return await endpoint(**plain)
+
+        return handler
+
+
+async def _plain_submission(request: Request) -> dict[str, Any] | None:
+    """``submit_job``'s arguments from a plain request (:class:`_PlainSubmitRoute`), else None."""
+    if request.app.dependency_overrides:
+        return None
+    caller = authenticate(request)
+    keys = request.headers.getlist("idempotency-key")
+    if caller is None or len(keys) > 1 or (keys and len(keys[0]) > 255):
+        return None
+    if request.headers.get("content-type") != "application/json":
+        return None
+    try:
+        body = JobRequest.model_validate(json.loads(await request.body()))
+    except (ValueError, ValidationError):  # not JSON (JSONDecodeError, UnicodeDecodeError), or refused
+        return None
+    return {"body": body, "request": request, "caller": caller, "idempotency_key": keys[0] if keys else None}
+
+
 # ---- jobs -----------------------------------------------------------------------------------------
 
 
-@router.post("/jobs", status_code=status.HTTP_202_ACCEPTED, response_model=JobOut, responses={**E401, **E413, **E422},
-             summary="Submit a pipeline job")
 async def submit_job(
     body: JobRequest,
     request: Request,
@@ -193,6 +235,11 @@ async def submit_job(
     data = body.model_dump(exclude_none=True)
     ticket = _checked(request, "plan_job", data)
     return await request.app.state.submit_queue.put(_Queued(request, caller, "job", data, key, ticket))
+
+
+router.add_api_route("/jobs", submit_job, methods=["POST"], status_code=status.HTTP_202_ACCEPTED, response_model=JobOut,
+                     responses={**E401, **E413, **E422}, summary="Submit a pipeline job",
+                     route_class_override=_PlainSubmitRoute)
 
 
 @router.get("/jobs", response_model=JobList, responses={**E401, **E422_QUERY}, summary="List your jobs")
