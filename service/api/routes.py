@@ -110,8 +110,8 @@ def _checked(request: Request, method: str, data: dict[str, Any]) -> Any:
     """On the event loop, as the request arrives: the body's depth and strings first
     (everything after may recurse or store them), then the plan is sent ahead to the plan
     server (``Planner.prefetch``; None in process), so it is ready, or nearly, when the
-    submission's batch is stored.  An idempotent retry's plan is sent too and not used: the
-    server has cores to spare, this queue has not."""
+    submission's batch is stored.  An idempotent retry's plan is sent too (the server's
+    cache answers it) and not used: only the queue's thread knows it is a retry."""
     try:
         check_body(data)
     except RequestInvalid as exc:

@@ -290,6 +290,8 @@ class SubmissionsMixin(StoreBase):
         conflict is returned, not raised (one key's conflict is no other's), and None (no key)
         gives None."""
         out: list[Submission | IdempotencyConflict | None] = []
+        if all(item is None for item in keys):
+            return [None] * len(keys)
         with self.reading_rows() as conn:
             for item in keys:
                 try:
