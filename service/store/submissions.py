@@ -228,8 +228,10 @@ class SubmissionsMixin(StoreBase):
         in a savepoint of its own, in order.  Each gets its own outcome: its ``Submission``
         (created, or the earlier one its used Idempotency-Key replays), or the exception that
         refused it (``IdempotencyConflict``, a database error), whose rows are rolled back to
-        its savepoint while the others stay.  A transient lock failure retries the whole
-        transaction; any other failure of the transaction itself raises (nothing is stored).
+        its savepoint while the others stay (the batch goes in without savepoints first, and
+        only when one is refused is it stored again with them).  A transient lock failure
+        retries the whole transaction; any other failure of the transaction itself raises
+        (nothing is stored).
 
         The rows go in as a few INSERTs run as driver SQL (:class:`_Insert`; the ORM's unit of
         work spent ~10 ms on a job's 17 stages, SQLAlchemy's Core ~1 ms more than the driver),
@@ -242,6 +244,15 @@ class SubmissionsMixin(StoreBase):
     def _submit_all(self, submissions: Sequence[NewSubmission]) -> list[Submission | Exception]:
         inserts = self._inserts()
         prepared = [_Rows(sub, inserts) for sub in submissions]  # built before the write lock is taken
+        try:  # the usual case: every one goes in, without the savepoints' cost (~0.13 ms a submission)
+            with self.writing() as conn:
+                for rows in prepared:
+                    rows.insert(conn, inserts)
+            return [rows.submission() for rows in prepared]
+        except Exception as exc:  # noqa: BLE001 - one was refused, and all were rolled back
+            if is_transient(exc):
+                raise  # the whole transaction is retried
+        # again, each in a savepoint of its own: only the refused one is refused
         outcomes: list[Submission | Exception] = []
         with self.writing() as conn:
             for sub, rows in zip(submissions, prepared):
