@@ -189,9 +189,7 @@ def spread(items: list, count: int) -> list:
         return []
     if count >= n:
         return list(items)
-    if count == 1:
-        return [items[0]]
-    return [items[round(i * (n - 1) / (count - 1))] for i in range(count)]
+    return [items[round(i * (n - 1) / max(count - 1, 1))] for i in range(count)]
 
 
 def flops_share_by_part(flops: dict[str, Any]) -> dict[str, float]:

@@ -173,7 +173,7 @@ def test_a_text_only_plan_is_stored_and_answered_as_a_full_one(tmp_path, takes_t
 
     store = JobStore(f"sqlite:///{tmp_path / 'jobs.sqlite'}")
     store.create_schema()
-    inserts = store._inserts()
+    inserts = store._inserts
     for insert in inserts.values():
         insert.takes_text = takes_text
     spec = {"config": {"x": 1.5, "y": [1, 2]}, "name": "s0"}

@@ -43,7 +43,8 @@ from service.store import Conflict, IdempotencyConflict, Job, NewSubmission, Not
 
 router = APIRouter(dependencies=[Depends(require_principal)])
 Caller = Annotated[Principal, Depends(require_principal)]
-_IDEMPOTENCY_KEY = re.compile(r"^[\x21-\x7e]{1,255}$")
+MAX_KEY_LENGTH = 255  # an Idempotency-Key's characters at most (FastAPI's header check and ours)
+_IDEMPOTENCY_KEY = re.compile(rf"^[\x21-\x7e]{{1,{MAX_KEY_LENGTH}}}$")
 
 
 def _error(description: str, example: Any, model: type = ErrorOut) -> dict[str, Any]:
@@ -83,7 +84,7 @@ def _idempotency_key(value: str | None) -> str | None:
         return None
     if not _IDEMPOTENCY_KEY.match(value):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=[{
-            "loc": ["header", "Idempotency-Key"], "msg": "must be 1-255 visible ASCII characters",
+            "loc": ["header", "Idempotency-Key"], "msg": f"must be 1-{MAX_KEY_LENGTH} visible ASCII characters",
             "type": "value_error", "field": "Idempotency-Key"}])
     return value
 
@@ -123,8 +124,9 @@ def _store_submissions(batch: list[_Queued]) -> list[Any]:
     """One batch of the queue, in its worker thread, in order: each submission's answer (a
     Response) or the exception its request raises.  First every Idempotency-Key's earlier
     submission, in one read (a retry is never planned); then the plans of the new ones (a
-    refused one is its own 422); then the new ones in one transaction, each in a savepoint
-    of its own (``JobStore.submit_many``); the runner is told about new work once."""
+    refused one is its own 422); then the new ones in one transaction
+    (``JobStore.submit_many``: a refused one is rolled back alone); the runner is told about
+    new work once."""
     ctx = batch[0].request.app.state
     prints = [fingerprint(q.kind, q.data) for q in batch]
     outcomes: list[Any] = ctx.store.replays([(q.caller.owner_hash, q.key, fp) if q.key else None
@@ -206,7 +208,7 @@ async def _plain_submission(request: Request) -> dict[str, Any] | None:
         return None
     caller = authenticate(request)
     keys = request.headers.getlist("idempotency-key")
-    if caller is None or len(keys) > 1 or (keys and len(keys[0]) > 255):
+    if caller is None or len(keys) > 1 or (keys and len(keys[0]) > MAX_KEY_LENGTH):
         return None
     if request.headers.get("content-type") != "application/json":
         return None
@@ -224,7 +226,7 @@ async def submit_job(
     body: JobRequest,
     request: Request,
     caller: Caller,
-    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=255)] = None,
+    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=MAX_KEY_LENGTH)] = None,
 ) -> Response:
     """Validates the request by composing its Hydra config, stores the job and queues it.
 
@@ -302,7 +304,7 @@ async def submit_sweep(
     body: SweepRequest,
     request: Request,
     caller: Caller,
-    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=255)] = None,
+    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=MAX_KEY_LENGTH)] = None,
 ) -> Response:
     """Its size is checked first (at most ``MOENERF_MAX_SWEEP_JOBS`` points), then every point
     is validated before anything is stored: one bad point rejects the sweep."""

@@ -6,6 +6,7 @@ import json
 import uuid
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from functools import cached_property
 from types import SimpleNamespace
 from typing import Any
 
@@ -217,7 +218,7 @@ class SubmissionsMixin(StoreBase):
     ) -> Submission:
         """Persist one job (or a sweep of jobs) atomically; a known Idempotency-Key replays
         (:meth:`submit_many` of one submission; its error raised)."""
-        (outcome,) = self._submit_all([NewSubmission(owner_hash, owner_name, list(jobs), idempotency_key, fingerprint,
+        (outcome,) = self.submit_many([NewSubmission(owner_hash, owner_name, list(jobs), idempotency_key, fingerprint,
                                                      sweep_request)])
         if isinstance(outcome, Exception):
             raise outcome
@@ -239,10 +240,7 @@ class SubmissionsMixin(StoreBase):
         key and replays the first.  A created submission carries its job records
         (``Submission.jobs``: plain objects with the attributes ``get_job`` would read back), so
         the API answers without reading them."""
-        return self._submit_all(submissions)
-
-    def _submit_all(self, submissions: Sequence[NewSubmission]) -> list[Submission | Exception]:
-        inserts = self._inserts()
+        inserts = self._inserts
         prepared = [_Rows(sub, inserts) for sub in submissions]  # built before the write lock is taken
         try:  # the usual case: every one goes in, without the savepoints' cost (~0.13 ms a submission)
             with self.writing() as conn:
@@ -279,16 +277,15 @@ class SubmissionsMixin(StoreBase):
                 return existing
         return exc
 
+    @cached_property
     def _inserts(self) -> dict[str, _Insert]:
-        inserts = getattr(self, "_compiled_inserts", None)
-        if inserts is None:
-            dialect = self.engine.dialect
-            inserts = self._compiled_inserts = {
-                "key": _Insert(IdempotencyKey.__table__, _KEY_COLUMNS, dialect),
-                "job": _Insert(Job.__table__, _JOB_COLUMNS, dialect),
-                "stage": _Insert(Stage.__table__, _STAGE_COLUMNS, dialect),
-            }
-        return inserts
+        """The submission's INSERTs, compiled once for the store's dialect."""
+        dialect = self.engine.dialect
+        return {
+            "key": _Insert(IdempotencyKey.__table__, _KEY_COLUMNS, dialect),
+            "job": _Insert(Job.__table__, _JOB_COLUMNS, dialect),
+            "stage": _Insert(Stage.__table__, _STAGE_COLUMNS, dialect),
+        }
 
     def replay(self, owner_hash: str, key: str, fingerprint: str) -> Submission | None:
         """The earlier submission under this Idempotency-Key, if any (IdempotencyConflict when
@@ -358,7 +355,7 @@ class SubmissionsMixin(StoreBase):
         retry answers with, at a sixth of the ORM's cost (its identity map, instrumented
         attributes and selectin loading) and a third of SQLAlchemy Core's (its statement
         handling, and decoding the config and stage specs, which the answer never shows)."""
-        selects = self._selects()
+        selects = self._selects
         with self.reading_rows() as conn:
             if owner_hash is None:
                 job = selects["job"].first(conn, id=job_id)
@@ -369,16 +366,15 @@ class SubmissionsMixin(StoreBase):
             job.stages = selects["stages"].all(conn, job_id=job_id)
         return job
 
+    @cached_property
     def _selects(self) -> dict[str, _Select]:
-        selects = getattr(self, "_compiled_selects", None)
-        if selects is None:
-            dialect = self.engine.dialect
-            selects = self._compiled_selects = {
-                "job": _Select(Job, ("id",), dialect),
-                "owned job": _Select(Job, ("id", "owner_hash"), dialect),
-                "stages": _Select(Stage, ("job_id",), dialect, order_by="position"),
-            }
-        return selects
+        """The retry read-back's SELECTs, compiled once for the store's dialect."""
+        dialect = self.engine.dialect
+        return {
+            "job": _Select(Job, ("id",), dialect),
+            "owned job": _Select(Job, ("id", "owner_hash"), dialect),
+            "stages": _Select(Stage, ("job_id",), dialect, order_by="position"),
+        }
 
     def list_jobs(
         self, owner_hash: str, state: str | None = None, limit: int = 50, offset: int = 0
