@@ -39,7 +39,8 @@ def test_mlp_matches_the_plain_stack_outputs_and_gradients(dtype, widths, extra)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("widths,extra", [([39, 64, 64, 3], [27]), ([13, 16, 3], []), ([150, 24, 24, 3], [15])])
+@pytest.mark.parametrize("widths,extra", [([39, 64, 64, 3], [27]), ([13, 16, 3], []), ([150, 24, 24, 3], [15]),
+                                          ([39, 63, 63, 3], [27]), ([31, 15, 3], []), ([38, 62, 50, 3], [6])])
 def test_mlp_on_batches_that_take_the_padded_gemm_layouts(dtype, widths, extra):
     # enough rows for the layouts chosen for the BLAS (weight gradients as (a^T g)^T, input
     # gradients over the next multiple of 8 columns of W, or of W padded with zeros)
@@ -135,7 +136,8 @@ def test_positional_encoding_double_angle_error_stays_small_at_high_frequencies(
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("widths,extra", [([32, 64, 16], []), ([32, 64, 64, 3], [16]), ([39, 24, 24, 3], [27]), ([12, 8, 8, 8, 3], [2, 4])])
+@pytest.mark.parametrize("widths,extra", [([32, 64, 16], []), ([32, 64, 64, 3], [16]), ([39, 24, 24, 3], [27]), ([12, 8, 8, 8, 3], [2, 4]),
+                                          ([39, 63, 63, 3], [27]), ([31, 15, 7], [])])
 def test_mlp_in_row_blocks_matches_the_plain_stack(monkeypatch, dtype, widths, extra):
     # blocks of 64 rows: 5 blocks and a ragged sixth over 350 rows, forward, no-grad forward and
     # every gradient (weights and biases summed over the blocks: other orders of the same sums)
@@ -170,3 +172,18 @@ def test_mlp_at_the_default_row_block_size():
     params = [x, *m.parameters()]
     for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-3)  # sums of 20000 O(1) products, other orders
+
+
+def test_mlp_pads_widths_a_unit_or_two_short_of_a_multiple_of_8_with_zero_units():
+    # 39 -> 63 -> 63 -> 3 runs as 40 -> 64 -> 64 -> 3 (the input padded only where it is read
+    # through the block scratch, i.e. with extra blocks); 50 is 6 short: left as it is
+    from moenerf.fields.encoding import _aligned_params
+
+    m = MLP([39, 63, 63, 50, 3])
+    params = list(m.parameters())
+    shapes = [tuple(t.shape) for t in _aligned_params(params, pad_input=True)]
+    assert shapes == [(64, 40), (64,), (64, 64), (64,), (50, 64), (50,), (3, 50), (3,)]
+    assert tuple(_aligned_params(params, pad_input=False)[0].shape) == (64, 39)
+    padded = _aligned_params(params, pad_input=True)
+    assert torch.equal(padded[0][:63, :39], params[0].detach()) and not padded[0][63:].any() and not padded[0][:, 39:].any()
+    assert not padded[1][63:].any()

@@ -262,9 +262,51 @@ class MLP(nn.Sequential):
             raise ValueError("MLP: the extra input blocks get no gradient; concatenate them to x")
         params = [t for m in linears for t in (m.weight, m.bias)]
         if torch.is_grad_enabled() and (x.requires_grad or any(t.requires_grad for t in params)):
-            return _MLPFunction.apply(x, len(extra), *extra, *params)
+            return _MLPFunction.apply(x, len(extra), *extra, *_aligned_params(params, bool(extra)))
         with torch.no_grad():
+            params = _aligned_params(params, bool(extra))
             return _mlp_forward(x, extra, params[0::2], params[1::2], keep=False)[0]
+
+
+def _aligned_width(width: int) -> int:
+    return -(-width // _GEMM_WIDTH) * _GEMM_WIDTH
+
+
+def _aligned_params(params: list[Tensor], pad_input: bool) -> list[Tensor]:
+    """The stack's [w0, b0, w1, b1, ...] with zero units added where a width is a few short of a
+    multiple of 8 (:data:`_ALIGN_SLACK`): the hidden widths, and with ``pad_input`` the first
+    layer's input (read through the zeroed block scratch of :func:`_block_input`; an input
+    without extra blocks is read as it is).
+
+    MKL's sgemm runs these thin products far below speed when a width is not a multiple of 8
+    ([8192, 63] x [63, 63]: 1106 us against 772 for 64 x 64; the first layer 39 -> 63: 705 us
+    against 515 for 40 -> 64; docs/core.md).  A zero unit is exact: its weights and bias are 0,
+    so its ReLU output is 0, and the next layer's weights from it are 0, so every real unit sums
+    the same products (plus exact zeros; only the BLAS's blocking order differs).  ``F.pad``
+    is differentiable: the padded gradients are sliced back to the real parameters by autograd.
+    The output width is never padded."""
+    weights, biases = params[0::2], params[1::2]
+    out: list[Tensor] = []
+    prev_pad = _align_pad(weights[0].shape[1]) if pad_input else 0  # the first layer's input columns
+    for i, (w, b) in enumerate(zip(weights, biases)):
+        pad = _align_pad(w.shape[0]) if i < len(weights) - 1 else 0
+        if pad or prev_pad:
+            w = F.pad(w, (0, prev_pad, 0, pad))
+            b = F.pad(b, (0, pad))
+        out += [w, b]
+        prev_pad = pad
+    return out
+
+
+# A width is padded to the next multiple of 8 when that adds at most this many units: 63 -> 64
+# and 39 -> 40 run in 0.6-0.7x the time (fewer than 1/8 more products); 50 -> 56 adds 12% more
+# products for a 1.2x faster rate, no gain (bench/bench_families.py, docs/core.md).
+_ALIGN_SLACK = 2
+
+
+def _align_pad(width: int) -> int:
+    pad = _aligned_width(width) - width
+    return pad if 0 < pad <= _ALIGN_SLACK else 0
 
 
 # Batches of more than two blocks of _MLP_ROWS rows run layer after layer one block of rows at a
@@ -299,7 +341,8 @@ def _mlp_forward_rows(x: Tensor, extra, weights, biases, keep: bool) -> tuple[Te
     else:  # one block's scratch per hidden layer
         acts = [x.new_empty(_MLP_ROWS, w.shape[0]) for w in weights[:-1]]
     out = x.new_empty(p_count, weights[-1].shape[0])
-    xin = x.new_empty(_MLP_ROWS, weights[0].shape[1]) if extra else None
+    # zeros: columns past the input (a padded first layer, :func:`_aligned_params`) must read 0
+    xin = x.new_zeros(_MLP_ROWS, weights[0].shape[1]) if extra else None
     for s in range(0, p_count, _MLP_ROWS):
         e = min(p_count, s + _MLP_ROWS)
         rows = slice(s, e) if keep else slice(0, e - s)
@@ -353,7 +396,7 @@ def _mlp_backward_rows(g: Tensor, x: Tensor, extra, acts: list[Tensor], weights,
     as the whole-batch pass; the weight and bias gradients are summed over the blocks."""
     n, p_count = len(weights), g.shape[0]
     wsum = [_GradSum() for _ in range(n)]
-    xin = g.new_empty(_MLP_ROWS, weights[0].shape[1]) if extra and needs[0] else None
+    xin = g.new_zeros(_MLP_ROWS, weights[0].shape[1]) if extra and needs[0] else None
     bsum: list[Tensor | None] = [None] * n
     scratch: dict[int, Tensor] = {}
     w0, col = weights[0], x.shape[1]
@@ -437,7 +480,9 @@ class _MLPFunction(torch.autograd.Function):
         w0, col = weights[0], x.shape[1]
         if needs[0]:
             blocks = [_weight_grad(g, x)] + [_weight_grad(g, e) for e in extra]
-            grads[0] = torch.cat(blocks, dim=1) if extra else blocks[0]
+            if w0.shape[1] > sum(b.shape[1] for b in blocks):  # padded input columns: no input, no gradient
+                blocks.append(g.new_zeros(w0.shape[0], w0.shape[1] - sum(b.shape[1] for b in blocks)))
+            grads[0] = torch.cat(blocks, dim=1) if len(blocks) > 1 else blocks[0]
         if needs[1]:
             grads[1] = g.sum(0)
         grad_x = _padded_mm(g, w0, col) if ctx.needs_input_grad[0] else None
