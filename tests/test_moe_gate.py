@@ -192,3 +192,21 @@ def test_temperature_divides_the_logits_and_noise_only_acts_while_training():
         gate_spec({"temperature": 0})
     with pytest.raises(ValueError, match="noise"):
         gate_spec({"noise": -1})
+
+
+@pytest.mark.parametrize("num_experts", [2, 3, 5])
+def test_gate_softmax_over_the_transposed_layout_matches_the_last_dim_softmax(num_experts):
+    # the gate takes the softmax over dim 0 of the [M, P] view (the fast layout on the CPU); it
+    # must equal the plain softmax over the last dim, values and gradients, to float32 rounding
+    from moenerf.moe.gate import _probabilities
+
+    torch.manual_seed(num_experts)
+    logits = (torch.randn(4097, num_experts) * 5).requires_grad_(True)
+    g = torch.randn(4097, num_experts)
+    out = _probabilities(logits)
+    ref = torch.softmax(logits, dim=-1)
+    assert out.shape == ref.shape
+    torch.testing.assert_close(out, ref)
+    (a,) = torch.autograd.grad(out, logits, g)
+    (b,) = torch.autograd.grad(ref, logits, g)
+    torch.testing.assert_close(a, b)

@@ -156,7 +156,13 @@ def gate_spec(spec: dict[str, Any] | None) -> dict[str, Any]:
 
 
 def _probabilities(logits: Tensor) -> Tensor:
-    return torch.softmax(logits.to(torch.promote_types(logits.dtype, torch.float32)), dim=-1)
+    """The softmax over the M experts of [P, M] logits, taken over dim 0 of the [M, P] view and
+    returned as its [P, M] view: the CPU kernel over a last dimension of 3-5 entries runs one
+    short row at a time, 5-6x slower forward (30k x 3: 2.0 ms against 0.36) and 3-6x forward and
+    backward; the other layout vectorises along P.  The same sums and exps per point (rounding
+    may differ in the last bit: tests/test_moe_gate.py)."""
+    logits = logits.to(torch.promote_types(logits.dtype, torch.float32))
+    return torch.softmax(logits.t(), dim=0).t()
 
 
 class Gate(nn.Module):
