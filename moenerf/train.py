@@ -196,8 +196,8 @@ def train_field(
 
             idx = torch.randint(0, origins.shape[0], (cfg.batch_rays,), generator=generator).to(device)
             jitter = torch.rand(cfg.batch_rays, generator=generator).to(device) if cfg.jitter else None
-            out = render_rays(field, origins[idx], dirs[idx], settings, occupancy, jitter)
-            mse = photometric_loss(out.rgb, target[idx])
+            out = render_rays(field, origins.index_select(0, idx), dirs.index_select(0, idx), settings, occupancy, jitter)
+            mse = photometric_loss(out.rgb, target.index_select(0, idx))
             losses, stats = field.collect_reports()
             losses.update(field.regularization())
             if cfg.opacity_entropy_weight > 0:

@@ -236,7 +236,8 @@ class MoEField(Field):
             kept_idx = (alpha_d.detach() > self.density_filter.threshold).nonzero().squeeze(1)
             if kept_idx.numel() < n:
                 kept = kept_idx
-        xf = xn if kept is None else xn[kept]
+        # index_select throughout, not x[kept]: several times faster on the CPU, the same rows
+        xf = xn if kept is None else xn.index_select(0, kept)
         num_kept = xf.shape[0]
 
         # Sec. 3.3 / 3.4: probabilities, top-k, dispatch.
@@ -248,7 +249,7 @@ class MoEField(Field):
             df = None
             if self.gate.use_dirs:
                 df = d if d is not None else torch.zeros_like(x)  # density(x) has no view: route as for d = 0
-                df = df if kept is None else df[kept]
+                df = df if kept is None else df.index_select(0, kept)
             probs = self.gate(xf, df)
             # renormalised only for k > 1, as the authors do: a k = 1 weight of 1 would cut the gate
             # off from the photometric loss
@@ -265,10 +266,10 @@ class MoEField(Field):
             if routed.counts[i] == 0:
                 continue  # an expert without points costs nothing
             local, weight = routed.expert(i)
-            index = local if kept is None else (kept if local is None else kept[local])
-            xi = x if index is None else x[index]
+            index = local if kept is None else (kept if local is None else kept.index_select(0, local))
+            xi = x if index is None else x.index_select(0, index)
             if with_rgb:
-                di = d if index is None else d[index]
+                di = d if index is None else d.index_select(0, index)
                 rgb_i, sigma_i = expert(xi, di)
                 combiner.add(index, weight, sigma_i, rgb_i)
             else:
@@ -290,8 +291,8 @@ class MoEField(Field):
             self.report_loss("aux", self.config.lambda_aux * aux)
         if alpha_d is not None and self.density_filter.learned and num_kept > 0:
             # Distil V_D towards the mixture on the points it let through.
-            a_d = alpha_d if kept is None else alpha_d[kept]
-            s = sigma.detach() if kept is None else sigma.detach()[kept]
+            a_d = alpha_d if kept is None else alpha_d.index_select(0, kept)
+            s = sigma.detach() if kept is None else sigma.detach().index_select(0, kept)
             a_mix = alpha_from_density(s, torch.full_like(s, self.filter_step))
             w = self.config.filter["distill_weight"]
             self.report_loss("filter", w * torch.mean((a_d - a_mix.to(a_d.dtype)) ** 2))

@@ -83,7 +83,7 @@ def dispatch(values: Tensor, indices: Tensor, num_experts: int) -> Dispatch:
     flat = indices.reshape(-1)
     order = torch.argsort(flat, stable=True)  # stable: points stay ascending within each expert
     counts = torch.bincount(flat, minlength=num_experts).tolist()  # the one host sync
-    return Dispatch(counts, order // k, values.reshape(-1)[order], n)
+    return Dispatch(counts, order // k, values.reshape(-1).index_select(0, order), n)
 
 
 class Combiner:
