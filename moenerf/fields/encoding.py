@@ -268,10 +268,6 @@ class MLP(nn.Sequential):
             return _mlp_forward(x, extra, params[0::2], params[1::2], keep=False)[0]
 
 
-def _aligned_width(width: int) -> int:
-    return -(-width // _GEMM_WIDTH) * _GEMM_WIDTH
-
-
 def _aligned_params(params: list[Tensor], pad_input: bool) -> list[Tensor]:
     """The stack's [w0, b0, w1, b1, ...] with zero units added where a width is a few short of a
     multiple of 8 (:data:`_ALIGN_SLACK`): the hidden widths, and with ``pad_input`` the first
@@ -300,13 +296,13 @@ def _aligned_params(params: list[Tensor], pad_input: bool) -> list[Tensor]:
 
 # A width is padded to the next multiple of 8 when that adds at most this many units: 63 -> 64
 # and 39 -> 40 run in 0.6-0.7x the time (fewer than 1/8 more products); 50 -> 56 adds 12% more
-# products for a 1.2x faster rate, no gain (bench/bench_families.py, docs/core.md).
+# products for a 1.2x faster rate, no gain (a scratch micro-benchmark; figures in docs/core.md).
 _ALIGN_SLACK = 2
 
 
 def _align_pad(width: int) -> int:
-    pad = _aligned_width(width) - width
-    return pad if 0 < pad <= _ALIGN_SLACK else 0
+    pad = -width % _GEMM_WIDTH
+    return pad if pad <= _ALIGN_SLACK else 0
 
 
 # Batches of more than two blocks of _MLP_ROWS rows run layer after layer one block of rows at a
@@ -480,8 +476,9 @@ class _MLPFunction(torch.autograd.Function):
         w0, col = weights[0], x.shape[1]
         if needs[0]:
             blocks = [_weight_grad(g, x)] + [_weight_grad(g, e) for e in extra]
-            if w0.shape[1] > sum(b.shape[1] for b in blocks):  # padded input columns: no input, no gradient
-                blocks.append(g.new_zeros(w0.shape[0], w0.shape[1] - sum(b.shape[1] for b in blocks)))
+            padded = w0.shape[1] - sum(b.shape[1] for b in blocks)
+            if padded:  # padded input columns (_aligned_params): no input, a zero gradient
+                blocks.append(g.new_zeros(w0.shape[0], padded))
             grads[0] = torch.cat(blocks, dim=1) if len(blocks) > 1 else blocks[0]
         if needs[1]:
             grads[1] = g.sum(0)
