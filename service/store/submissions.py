@@ -310,7 +310,7 @@ class SubmissionsMixin(StoreBase):
 
     def _replay_in(self, conn: Connection, owner_hash: str, key: str, fingerprint: str) -> Submission | None:
         # driver SQL: SQLAlchemy's statement handling cost more than the query
-        row = conn.exec_driver_sql(self._key_lookup(), self._key_params(owner_hash, key)).first()
+        row = self._selects["key"].first(conn, owner_hash=owner_hash, key=key)
         if row is None:
             return None
         if row.fingerprint != fingerprint:
@@ -319,23 +319,6 @@ class SubmissionsMixin(StoreBase):
             ids = conn.scalars(select(Job.id).where(Job.sweep_id == row.sweep_id).order_by(Job.sweep_index)).all()
             return Submission(created=False, job_ids=list(ids), sweep_id=row.sweep_id)
         return Submission(created=False, job_ids=[row.job_id])
-
-    def _key_lookup(self) -> str:
-        """The key's SELECT as the dialect's SQL, compiled once (its columns are plain strings:
-        no bind or result processing to apply)."""
-        sql = getattr(self, "_key_lookup_sql", None)
-        if sql is None:
-            keys = IdempotencyKey.__table__.c
-            compiled = (select(keys.fingerprint, keys.job_id, keys.sweep_id)
-                        .where(keys.owner_hash == bindparam("owner_hash"), keys.key == bindparam("key"))
-                        .compile(dialect=self.engine.dialect))
-            sql = self._key_lookup_sql = compiled.string
-            self._key_positional = compiled.positiontup
-        return sql
-
-    def _key_params(self, owner_hash: str, key: str) -> tuple | dict:
-        params = {"owner_hash": owner_hash, "key": key}
-        return params if self._key_positional is None else tuple(params[name] for name in self._key_positional)
 
     # --- reads -----------------------------------------------------------------------------
 
@@ -368,9 +351,11 @@ class SubmissionsMixin(StoreBase):
 
     @cached_property
     def _selects(self) -> dict[str, _Select]:
-        """The retry read-back's SELECTs, compiled once for the store's dialect."""
+        """The Idempotency-Key lookup's and the retry read-back's SELECTs, compiled once for the
+        store's dialect."""
         dialect = self.engine.dialect
         return {
+            "key": _Select(IdempotencyKey, ("owner_hash", "key"), dialect),
             "job": _Select(Job, ("id",), dialect),
             "owned job": _Select(Job, ("id", "owner_hash"), dialect),
             "stages": _Select(Stage, ("job_id",), dialect, order_by="position"),
