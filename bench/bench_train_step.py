@@ -94,8 +94,10 @@ def main() -> None:
             subprocess.run([sys.executable, "-m", "moenerf", "simulate", "diffuse", "--out", data, "--resolution",
                             str(args.resolution), "--num-train", "100", "--num-val", "0", "--num-test", "1"],
                            check=True, capture_output=True, cwd=ROOT)
-        # the quick preset's smallest expert (conf/experiment/quick.yaml), scaled by --factor
-        kwargs = {"num_voxels": 110592, "mlp_hidden": 40, "upsample_steps": []} if args.family == "dense" else {}
+        # the quick preset's smallest expert (conf/experiment/quick.yaml, conf/expert/dense.yaml), scaled by
+        # --factor as the pipeline scales it: the decoder widens with the voxels per axis (63 wide at x4)
+        kwargs = ({"num_voxels": 110592, "mlp_hidden": 40, "upsample_steps": [], "decoder_scaling": "resolution"}
+                  if args.family == "dense" else {})
         spec = {"data": data, "family": args.family, "kwargs": kwargs, "factor": args.factor, "steps": args.steps,
                 "rays": args.rays, "threads": args.threads}
         rows: dict[str, list[dict]] = {"working tree": [], args.baseline: []} if base else {"working tree": []}
