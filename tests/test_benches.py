@@ -39,14 +39,17 @@ def test_an_unknown_revision_is_one_clear_line():
     assert out.returncode != 0 and "--baseline no-such-rev: git archive failed" in out.stderr
 
 
+def _bench(script: str, *args: str):
+    """A training bench at toy size (16 px, a 0.05x expert, 3 steps of 64 rays), which must succeed."""
+    out = subprocess.run([sys.executable, f"bench/{script}", "--resolution", "16", "--factor", "0.05", "--steps", "3",
+                          "--rays", "64", *args], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out
+
+
 @pytest.mark.slow  # a scene simulated, then three trainings of a few steps in subprocesses: ~40 s
 def test_the_training_step_bench_prints_both_codes_and_their_ratio():
-    out = subprocess.run(
-        [sys.executable, "bench/bench_train_step.py", "--resolution", "16", "--factor", "0.05", "--steps", "3",
-         "--rays", "64", "--baseline", "HEAD", "--rounds", "1"],
-        cwd=ROOT, capture_output=True, text=True, timeout=600,
-    )
-    assert out.returncode == 0, out.stderr[-2000:]
+    out = _bench("bench_train_step.py", "--baseline", "HEAD", "--rounds", "1")
     rows = [line.split() for line in out.stdout.splitlines() if line.startswith(("working tree", "HEAD "))]
     assert len(rows) == 2
     for row in rows:
@@ -92,3 +95,62 @@ def test_the_load_test_runs_with_and_without_the_plan_server():
     for run in runs:
         assert "each submission created exactly one job: yes" in run
         assert "submissions accepted : 12 in" in run and "errors: none" in run
+
+
+def _probe():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("probe_masked_adam", ROOT / "bench" / "probe_masked_adam.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _adam_steps(opt, params, grads):
+    for g in grads:
+        opt.zero_grad(set_to_none=True)
+        for p, gi in zip(params, g):
+            p.grad = gi.clone()
+        opt.step()
+
+
+def test_masked_adam_is_adam_where_every_row_has_a_gradient_and_leaves_gradientless_rows_untouched():
+    import torch
+
+    probe = _probe()
+    gen = torch.Generator().manual_seed(0)
+    grid0, mlp0 = torch.randn(2, 3, 4, 5, generator=gen), torch.randn(6, 7, generator=gen)
+    steps = [(torch.randn(2, 3, 4, 5, generator=gen), torch.randn(6, 7, generator=gen)) for _ in range(4)]
+    # every row has a gradient at every step: the masked update is torch's Adam (float32, another
+    # order of the same operations: a few ulps after four steps)
+    a = [grid0.clone().requires_grad_(), mlp0.clone().requires_grad_()]
+    b = [grid0.clone().requires_grad_(), mlp0.clone().requires_grad_()]
+    masked = probe.MaskedAdam([{"name": "feature_grid", "params": [a[0]], "lr": 0.1},
+                               {"name": "rgbnet", "params": [a[1]], "lr": 0.01}], ("feature_grid",), betas=(0.9, 0.99))
+    plain = torch.optim.Adam([{"params": [b[0]], "lr": 0.1}, {"params": [b[1]], "lr": 0.01}], betas=(0.9, 0.99))
+    _adam_steps(masked, a, steps)
+    _adam_steps(plain, b, steps)
+    for x, y in zip(a, b):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(masked.state[a[0]]["exp_avg_sq"], plain.state[b[0]]["exp_avg_sq"], rtol=1e-5, atol=1e-7)
+    # rows (the last axis: one vertex's channels) without a gradient keep value and moments exactly
+    before = [t.detach().clone() for t in (a[0], masked.state[a[0]]["exp_avg"], masked.state[a[0]]["exp_avg_sq"])]
+    g = torch.randn(2, 3, 4, 5, generator=gen)
+    g[0, 1] = 0.0  # four rows of five channels with no gradient
+    _adam_steps(masked, a, [(g, torch.randn(6, 7, generator=gen))])
+    after = (a[0].detach(), masked.state[a[0]]["exp_avg"], masked.state[a[0]]["exp_avg_sq"])
+    for x, y in zip(before, after):
+        assert torch.equal(x[0, 1], y[0, 1])  # not computed at all: exact
+        assert not torch.equal(x[1], y[1])  # rows with a gradient moved
+
+
+@pytest.mark.slow  # a scene simulated, then two trainings of a few steps: ~15 s
+def test_the_masked_adam_probe_prints_each_variant_against_dense_adam():
+    out = _bench("probe_masked_adam.py", "--eval-images", "2", "--variants", "dense,grids")
+    rows = {line.split()[0]: line.split() for line in out.stdout.splitlines() if line.startswith(("dense ", "grids "))}
+    assert set(rows) == {"dense", "grids"}
+    assert 0 < float(rows["grids"][1]) < 100 and float(rows["grids"][2]) == pytest.approx(
+        float(rows["grids"][1]) - float(rows["dense"][1]), abs=0.011)
+    bad = subprocess.run([sys.executable, "bench/probe_masked_adam.py", "--variants", "sparse"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "--variants: unknown sparse" in bad.stderr
