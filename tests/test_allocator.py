@@ -48,6 +48,7 @@ def probe(malloc: str | None) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # two subprocesses that import torch and fault in large tensors: ~7 s
 @pytest.mark.skipif(not GLIBC, reason="mallopt is glibc's")
 def test_kept_heap_stops_refaulting_large_tensors():
     heap, system = probe(None), probe("system")

@@ -88,6 +88,7 @@ def test_the_wire_keeps_every_field_and_text():
     assert _stored(back) == _stored(job) and back.config is None
 
 
+@pytest.mark.slow  # a plan server killed and its successor started: ~3-4 s
 def test_prefetched_requests_survive_a_killed_server(tmp_path):
     """SIGKILL while plans are in flight: every one is still answered (by the server's successor
     or in the API process), the same plan as here, and the next request gets a new server."""
@@ -107,6 +108,7 @@ def test_prefetched_requests_survive_a_killed_server(tmp_path):
         remote.close()
 
 
+@pytest.mark.slow  # waits out a hung plan server's deadline: ~4 s
 def test_a_hung_server_is_replaced_and_the_request_planned_here(tmp_path):
     settings = _settings(tmp_path)
     remote = RemotePlanner(settings)
