@@ -5,7 +5,7 @@ feature grid alone or on both grids; each evaluated on the test views.
 
 A masked update is what would let a sparse backward skip the dense grid gradient, the dense Adam
 pass and the gradient guard's norm over the whole grid, about a tenth of a dense training step
-(docs/moe.md, "The same bar on another machine").  The masking here is computed from the dense
+(docs/moe.md, "A third machine, and DVGO's masked Adam").  The masking here is computed from the dense
 gradient, so this probe is no faster: it measures only what masking does to the quality.
 
     .venv/bin/python bench/probe_masked_adam.py                       # 1500 steps, about 8 minutes
@@ -80,13 +80,12 @@ class MaskedAdam(torch.optim.Adam):
 
 
 def masked_optimizer(masked: tuple[str, ...]):
-    """A stand-in for :func:`moenerf.train.build_optimizer` that builds a :class:`MaskedAdam`."""
+    """A stand-in for :func:`moenerf.train.build_optimizer`: its param groups (learning rates,
+    betas, fused) in a :class:`MaskedAdam`, so the unmasked groups step exactly as in training."""
+    build_plain = trainer.build_optimizer
 
     def build(field, base_lrs=None):
-        groups = field.param_groups()
-        for g in groups:
-            g["initial_lr"] = g["lr"] if base_lrs is None else base_lrs.get(g["name"], g["lr"])
-        return MaskedAdam(groups, masked, betas=(0.9, 0.99))
+        return MaskedAdam(build_plain(field, base_lrs).param_groups, masked)
 
     return build
 
