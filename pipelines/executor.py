@@ -87,6 +87,9 @@ def _warm_worker() -> None:
 
     # the first Adam imports torch._dynamo (about 2 CPU s): not inside the first training stage's clock
     torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])
+    from moenerf.fields import native
+
+    native.load()  # built (about a second) or loaded here, not in a stage's clock
 
 
 def _stage_in_worker(spec: dict[str, Any], inputs: dict[str, dict[str, Any]], workdir: str, tracking, cache: bool,

@@ -41,7 +41,7 @@ from torch import Tensor
 from moenerf import cost
 from moenerf.fields import register
 from moenerf.fields.base import Field
-from moenerf.fields.encoding import MLP, DenseGrid, positional_encoding, positional_encoding_dim
+from moenerf.fields.encoding import MLP, DenseGrid, lookup_grids, positional_encoding, positional_encoding_dim
 
 
 DECODER_SCALINGS = ("fixed", "resolution")
@@ -136,7 +136,9 @@ class DenseGridField(Field):
 
     # ---- the field -----------------------------------------------------------------------------
     def _sigma(self, xn: Tensor) -> Tensor:
-        raw = self.density_grid(xn)[:, 0]
+        return self._activate(self.density_grid(xn)[:, 0])
+
+    def _activate(self, raw: Tensor) -> Tensor:
         return F.softplus(raw + self.act_shift) / self.voxel_size
 
     def density(self, x: Tensor) -> Tensor:
@@ -146,8 +148,8 @@ class DenseGridField(Field):
     def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
         cost.record(self.cost_name + ".forward", x.shape[0], self.flops_per_point()["forward"])
         xn = self.normalize(x)
-        sigma = self._sigma(xn)
-        feat = self.feature_grid(xn)
+        raw, feat = lookup_grids(xn, self.density_grid, self.feature_grid)  # one pass for both where it can
+        sigma = self._activate(raw[:, 0])
         rgb = torch.sigmoid(self.rgbnet(feat, positional_encoding(d.to(feat.dtype), self.view_freqs)))
         return rgb, sigma
 

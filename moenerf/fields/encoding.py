@@ -7,6 +7,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
+from moenerf.fields import native
+
 
 def positional_encoding(x: Tensor, num_freqs: int) -> Tensor:
     """[x, sin(2^l x), cos(2^l x)] for l < num_freqs (NeRF/DVGO view encoding): [P, D*(1+2L)].
@@ -204,6 +206,8 @@ class DenseGrid(nn.Module):
         """xn: [P, 3] in [-1, 1] (x, y, z) -> [P, C]."""
         if xn.shape[0] == 0:
             return xn.new_zeros(0, self.channels)
+        if native.applies(xn, self.grid):  # one C pass forward and backward (moenerf/fields/native)
+            return native.trilinear(xn, self.grid.view(*self.shape, self.channels))[0]
         if self.channels == 1:
             # one channel: grid_sample's per-channel gather is one gather, and on the CPU it is
             # ~4x faster forward than a gather of 1-float rows (per-row overhead); for C == 1 the
@@ -228,6 +232,18 @@ class DenseGrid(nn.Module):
             if g.shape[dim] > 1:
                 tv = tv + (g.diff(dim=dim) ** 2).mean()
         return tv
+
+
+def lookup_grids(xn: Tensor, *grids: DenseGrid) -> tuple[Tensor, ...]:
+    """Each grid's lookup at xn ([P, C_g] each), as ``grid(xn)`` would give.  Grids of one shape
+    share one native pass (the corner arithmetic once, one walk over the points, forward and
+    backward) where :func:`moenerf.fields.native.applies`; a grid with forward hooks (an
+    evaluation's read record) is called as a module, so its hooks see the lookup."""
+    same = all(g.shape == grids[0].shape for g in grids)
+    hooked = any(g._forward_pre_hooks or g._forward_hooks for g in grids)
+    if len(grids) > 1 and same and not hooked and xn.shape[0] and native.applies(xn, *(g.grid for g in grids)):
+        return native.trilinear(xn, *(g.grid.view(*g.shape, g.channels) for g in grids))
+    return tuple(g(xn) for g in grids)
 
 
 class MLP(nn.Sequential):

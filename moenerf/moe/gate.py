@@ -55,6 +55,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from moenerf import cost
+from moenerf.fields import native
 from moenerf.fields.encoding import MLP, DenseGrid, positional_encoding, positional_encoding_dim, trilinear_corners, weighted_row_gather
 
 GATE_KINDS = ("grid", "linear", "switch")
@@ -297,7 +298,16 @@ class DenseTable(nn.Module):
         return idx, w * inside[:, None]
 
     def forward(self, xn: Tensor) -> Tensor:
-        """xn: [P, 3] in [-1, 1] -> [P, C]."""
+        """xn: [P, 3] in [-1, 1] -> [P, C].  One native pass (moenerf/fields/native) where it
+        applies; a read record that wrapped :meth:`corners` still gets the stencils, and the
+        values come from the same pass as without it (a pruned render must equal the recorded)."""
+        xn = xn.to(self.table.dtype)
+        if xn.shape[0] and native.applies(xn, self.table):
+            if "corners" in self.__dict__:  # an instance attribute: a read record's wrapper
+                self.corners(xn)
+            inside = (xn.abs() <= 1.0).all(dim=-1).to(xn.dtype)
+            out = native.trilinear(xn.clamp(-1.0, 1.0), self.table.view(*self.shape, self.channels))[0]
+            return out * inside[:, None]
         idx, w = self.corners(xn)
         return weighted_row_gather(idx, w, self.table)[0]
 

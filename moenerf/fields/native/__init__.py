@@ -1,0 +1,172 @@
+"""Native (C) trilinear lookups of dense grids for the CPU, with a pure-PyTorch fallback.
+
+A dense expert's two lookups per point -- the density grid (one channel, ``grid_sample``) and
+the 12-channel feature grid (``embedding_bag`` forward, a sort and eight weighted bags
+backward) -- are about a third of its training step on the CPU.  ``trilinear.c`` does each in
+one pass over the points: forward a weighted sum of 8 vertex rows, backward the same 8 rows
+incremented in place in a zeroed gradient.  The math is the PyTorch path's
+(``grid_sample(align_corners=True, padding_mode="zeros")``); only the order of the float sums
+differs (``tests/test_native.py`` compares the two).
+
+The library is compiled on first use with the C compiler (``$CC``, else ``cc`` or ``gcc``;
+about a second) into ``$MOENERF_NATIVE_DIR`` (default ``~/.cache/moenerf/native``), under a
+name keyed by the source, the flags, the compiler and the machine, and loaded with ctypes.
+``make setup`` builds it; ``python -m moenerf.fields.native`` does too and says which path
+runs.  Without a compiler, or with ``MOENERF_NATIVE=0``, :func:`available` is False and
+callers keep the PyTorch path (one warning says why, when building failed).
+
+Used only where it applies: CPU float32 tensors, coordinates that need no gradient.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor
+from torch.autograd.function import once_differentiable
+
+SOURCE = Path(__file__).with_name("trilinear.c")
+FLAGS = ("-O3", "-shared", "-fPIC", "-std=c99")
+
+_lib: ctypes.CDLL | None = None
+_tried = False
+_reason: str | None = None
+
+
+def _compiler() -> str | None:
+    for cand in (os.environ.get("CC"), "cc", "gcc"):
+        if cand and shutil.which(cand):
+            return shutil.which(cand)
+    return None
+
+
+def library_path(cc: str) -> Path:
+    """Where the library for this source, these flags, this compiler and machine is kept."""
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout.splitlines()[:1]
+    key = hashlib.sha256()
+    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), cc.encode(), "".join(version).encode(),
+                 platform.machine().encode()):
+        key.update(part)
+        key.update(b"\0")
+    root = Path(os.environ.get("MOENERF_NATIVE_DIR") or Path.home() / ".cache" / "moenerf" / "native")
+    return root / f"libmoenerf_trilinear-{key.hexdigest()[:16]}.so"
+
+
+def _build(cc: str, target: Path) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        done = subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], capture_output=True, text=True, timeout=300)
+        if done.returncode != 0:
+            raise RuntimeError(f"{Path(cc).name} failed: {done.stderr.strip().splitlines()[-1] if done.stderr.strip() else done.returncode}")
+        os.replace(tmp, target)  # atomic: a concurrent process loads a whole file or builds its own
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def load() -> ctypes.CDLL | None:
+    """The library, built if needed; None (with :func:`reason` set) where it cannot be had."""
+    global _lib, _tried, _reason
+    if _tried:
+        return _lib
+    _tried = True
+    if os.environ.get("MOENERF_NATIVE", "1") == "0":
+        _reason = "disabled by MOENERF_NATIVE=0"
+        return None
+    cc = _compiler()
+    if cc is None:
+        _reason = "no C compiler (set CC, or install gcc)"
+        return None
+    try:
+        target = library_path(cc)
+        if not target.is_file():
+            _build(cc, target)
+        lib = ctypes.CDLL(str(target))
+    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        _reason = f"building {SOURCE.name} failed: {exc}"
+        warnings.warn(f"moenerf: native trilinear lookups unavailable ({_reason}); using the PyTorch path", stacklevel=2)
+        return None
+    ptrs = ctypes.POINTER(ctypes.c_void_p)
+    args = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
+            ctypes.c_int32, ptrs, ctypes.POINTER(ctypes.c_int64), ptrs]
+    for fn in (lib.moenerf_trilinear_forward, lib.moenerf_trilinear_backward):
+        fn.argtypes = args
+        fn.restype = None
+    _lib = lib
+    return _lib
+
+
+def available() -> bool:
+    return load() is not None
+
+
+def reason() -> str | None:
+    """Why the native path is not in use (None when it is)."""
+    load()
+    return _reason
+
+
+def applies(xn: Tensor, *grids: Tensor) -> bool:
+    """Whether :func:`trilinear` can serve this lookup: CPU float32, no gradient for ``xn``."""
+    if xn.device.type != "cpu" or xn.dtype != torch.float32 or xn.requires_grad:
+        return False
+    if any(g.device.type != "cpu" or g.dtype != torch.float32 for g in grids):
+        return False
+    return available()
+
+
+def _pointers(tensors: list[Tensor | None]):
+    return (ctypes.c_void_p * len(tensors))(*[t.data_ptr() if t is not None else None for t in tensors])
+
+
+def _run(fn, xn: Tensor, shape: tuple[int, int, int], ins: list[Tensor | None], channels: list[int],
+         outs: list[Tensor | None]) -> None:
+    nx, ny, nz = shape
+    fn(ctypes.c_void_p(xn.data_ptr()), xn.shape[0], nx, ny, nz, len(channels), _pointers(ins),
+       (ctypes.c_int64 * len(channels))(*channels), _pointers(outs))
+
+
+class _Trilinear(torch.autograd.Function):
+    """Lookups of grids [nx, ny, nz, C_g] (contiguous) at xn [P, 3]; gradients for the grids only."""
+
+    @staticmethod
+    def forward(ctx, xn: Tensor, *grids: Tensor):
+        xn = xn.contiguous()
+        shape = tuple(int(s) for s in grids[0].shape[:3])
+        channels = [int(g.shape[3]) for g in grids]
+        outs = [xn.new_empty(xn.shape[0], c) for c in channels]
+        _run(_lib.moenerf_trilinear_forward, xn, shape, [g.detach().contiguous() for g in grids], channels, outs)
+        ctx.save_for_backward(xn)
+        ctx.shape, ctx.channels = shape, channels
+        return tuple(outs)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, *gouts: Tensor):
+        (xn,) = ctx.saved_tensors
+        wanted = [g.contiguous() if g is not None and ctx.needs_input_grad[1 + i] else None for i, g in enumerate(gouts)]
+        grads = [xn.new_zeros(*ctx.shape, c) if g is not None else None for g, c in zip(wanted, ctx.channels)]
+        _run(_lib.moenerf_trilinear_backward, xn, ctx.shape, wanted, ctx.channels, grads)
+        return (None, *grads)
+
+
+def trilinear(xn: Tensor, *grids: Tensor) -> tuple[Tensor, ...]:
+    """For each grid [nx, ny, nz, C] (all of one spatial shape): its trilinear lookup [P, C] at
+    xn [P, 3] in [-1, 1] (x indexes the first axis).  Differentiable in the grids.  Call only
+    where :func:`applies`."""
+    if any(tuple(g.shape[:3]) != tuple(grids[0].shape[:3]) for g in grids):
+        raise ValueError("trilinear: the grids must share one spatial shape")
+    if xn.shape[0] == 0:
+        return tuple(xn.new_zeros(0, g.shape[3]) for g in grids)
+    return _Trilinear.apply(xn, *grids)

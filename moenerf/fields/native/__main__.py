@@ -1,0 +1,20 @@
+"""``python -m moenerf.fields.native``: build the native lookups (if needed) and say which path runs."""
+
+from __future__ import annotations
+
+import sys
+
+from moenerf.fields import native
+
+
+def main() -> int:
+    lib = native.load()
+    if lib is None:
+        print(f"moenerf native lookups: not in use ({native.reason()}); the PyTorch path runs")
+        return 0
+    print(f"moenerf native lookups: in use ({lib._name})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
