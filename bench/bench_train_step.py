@@ -5,11 +5,15 @@ does per step), reporting CPU and wall seconds per step, training PSNR and peak 
 ``bench_families.py`` times the fields alone on a fixed batch; this one times what a stage pays.
 With ``--baseline REV`` the revision's ``moenerf`` (``git archive``) is run beside the working
 tree's, ``--rounds`` times alternately, and the ratio of the best CPU seconds is printed: a
-speed-up measured under the same conditions.  The PSNR column shows whether the numerics moved.
+speed-up measured under the same conditions.  ``--native`` compares the working tree with its
+own native lookups off (``MOENERF_NATIVE=0``, moenerf/fields/native) instead.  ``--together``
+runs each round's two children at once, one per core: on a machine whose speed drifts within
+minutes both then see the same drift.  The PSNR column shows whether the numerics moved.
 
     .venv/bin/python bench/bench_train_step.py                        # expert2 of the quick preset
     .venv/bin/python bench/bench_train_step.py --factor 1 --steps 300 --baseline b92d05b
     .venv/bin/python bench/bench_train_step.py --data DIR              # an existing dataset folder
+    .venv/bin/python bench/bench_train_step.py --native --together --rounds 3
 """
 
 from __future__ import annotations
@@ -56,13 +60,21 @@ print(json.dumps({"moenerf": moenerf.__file__, "cpu_ms_per_step": 1000 * cpu / a
 """
 
 
-def run(code_root: str | None, spec: dict) -> dict:
+def start(code_root: str | None, spec: dict, native: bool = True) -> tuple[subprocess.Popen, str | None]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([p for p in (code_root, str(ROOT), env.get("PYTHONPATH")) if p])
+    env["MOENERF_NATIVE"] = "1" if native else "0"
     # run from a neutral folder: ``python -c`` puts the current folder first on sys.path, which
     # would shadow the revision's code with a checkout's
-    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(spec)], env=env, capture_output=True, text=True,
-                         cwd=tempfile.gettempdir())
+    child = subprocess.Popen([sys.executable, "-c", CHILD, json.dumps(spec)], env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, cwd=tempfile.gettempdir())
+    return child, code_root
+
+
+def finish(started: tuple[subprocess.Popen, str | None]) -> dict:
+    child, code_root = started
+    stdout, stderr = child.communicate()
+    out = subprocess.CompletedProcess(child.args, child.returncode, stdout, stderr)
     if out.returncode != 0:
         raise SystemExit(f"training child failed ({code_root or 'working tree'}):\n{out.stderr[-1500:]}")
     row = json.loads(out.stdout.strip().splitlines()[-1])
@@ -82,9 +94,14 @@ def main() -> None:
     p.add_argument("--rays", type=int, default=1024)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--baseline", default="", help="a git revision to run beside the working tree")
+    p.add_argument("--native", action="store_true", help="compare the working tree with its native lookups off")
+    p.add_argument("--together", action="store_true", help="run each round's two children at once, one per core")
     p.add_argument("--rounds", type=int, default=2)
     args = p.parse_args()
+    if args.native and args.baseline:
+        raise SystemExit("bench_train_step: --native compares the working tree with itself; leave out --baseline")
     base = export_revision(args.baseline) if args.baseline else ""
+    other = args.baseline if base else ("native off" if args.native else "")
     tmp = ""
     try:
         data = args.data
@@ -100,11 +117,19 @@ def main() -> None:
                   if args.family == "dense" else {})
         spec = {"data": data, "family": args.family, "kwargs": kwargs, "factor": args.factor, "steps": args.steps,
                 "rays": args.rays, "threads": args.threads}
-        rows: dict[str, list[dict]] = {"working tree": [], args.baseline: []} if base else {"working tree": []}
-        for _ in range(max(1, args.rounds) if base else 1):
-            rows["working tree"].append(run(None, spec))
-            if base:
-                rows[args.baseline].append(run(base, spec))
+        rows: dict[str, list[dict]] = {"working tree": [], other: []} if other else {"working tree": []}
+        for _ in range(max(1, args.rounds) if other else 1):
+            if not other:
+                rows["working tree"].append(finish(start(None, spec)))
+                continue
+            pair = [(None, True), (None, False)] if args.native else [(None, True), (base, True)]
+            if args.together:
+                started = [start(root, spec, native) for root, native in pair]
+                results = [finish(s) for s in started]
+            else:
+                results = [finish(start(root, spec, native)) for root, native in pair]
+            rows["working tree"].append(results[0])
+            rows[other].append(results[1])
     finally:
         for d in (base, tmp):
             if d:
@@ -118,9 +143,11 @@ def main() -> None:
             print(f"{name:14s} {r['cpu_ms_per_step']:12.1f} {r['wall_ms_per_step']:13.1f} {r['train_psnr']:11.2f} "
                   f"{r['samples_per_ray']:12.1f} {r['peak_rss_mib']:13.0f}")
         best[name] = min(r["cpu_ms_per_step"] for r in runs)
-    if base:
-        print(f"CPU per step, best of {args.rounds}: {args.baseline} {best[args.baseline]:.1f} ms, working tree "
-              f"{best['working tree']:.1f} ms: {best[args.baseline] / best['working tree']:.2f}x less CPU per step")
+    if other:
+        ratios = [b["cpu_ms_per_step"] / a["cpu_ms_per_step"] for a, b in zip(rows["working tree"], rows[other])]
+        print(f"CPU per step, best of {args.rounds}: {other} {best[other]:.1f} ms, working tree "
+              f"{best['working tree']:.1f} ms: {best[other] / best['working tree']:.2f}x less CPU per step "
+              f"(per round{', run together' if args.together else ''}: {', '.join(f'{r:.2f}x' for r in ratios)})")
 
 
 if __name__ == "__main__":

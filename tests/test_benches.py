@@ -59,6 +59,25 @@ def test_the_training_step_bench_prints_both_codes_and_their_ratio():
     assert 0.05 < ratio < 20
 
 
+@pytest.mark.slow  # a scene simulated, then two trainings of a few steps at once: ~30 s
+def test_the_training_step_bench_compares_the_native_lookups_with_the_torch_path():
+    out = _bench("bench_train_step.py", "--native", "--together", "--rounds", "1")
+    rows = [line.split() for line in out.stdout.splitlines() if line.startswith(("working tree", "native off"))]
+    assert len(rows) == 2
+    for row in rows:
+        cpu_ms, psnr = float(row[-5]), float(row[-3])
+        assert cpu_ms > 0 and 0 < psnr < 100
+    assert "run together" in out.stdout
+    ratio = float(out.stdout.split("ms: ")[-1].split("x less")[0])
+    assert 0.05 < ratio < 20
+
+
+def test_the_training_step_bench_refuses_native_with_a_baseline():
+    out = subprocess.run([sys.executable, "bench/bench_train_step.py", "--native", "--baseline", "HEAD"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "--native compares the working tree with itself" in out.stderr
+
+
 @pytest.mark.slow  # inductor compiles the dense field's step in a subprocess: ~30 s
 def test_the_compile_bench_prints_the_compiled_to_eager_ratio_or_why_not():
     import shutil

@@ -152,3 +152,28 @@ def test_the_build_is_kept_and_reused(tmp_path):
     stamp = built[0].stat().st_mtime_ns
     assert _probe(env).stdout.startswith("True None")
     assert [p.stat().st_mtime_ns for p in tmp_path.glob("libmoenerf_trilinear-*.so")] == [stamp]
+
+
+@needs_native
+def test_the_read_record_marks_the_same_boxes_in_c():
+    # the same IEEE double operations in the same order on both paths: equal booleans
+    from moenerf.moe.prune import DenseGridReads
+
+    g = torch.Generator().manual_seed(4)
+    xn = torch.rand(5000, 3, generator=g) * 2.4 - 1.2  # inside, near and beyond the faces
+    xn[:, 0] = xn[:, 0] * 0.5 - 0.6  # x in [-1.2, 0]: the far half of the grid stays unread
+    n = torch.tensor([6.0, 8.0, 5.0]) - 1
+    on_vertex = torch.round((xn[:800] + 1) * 0.5 * n) / n * 2 - 1  # within float rounding of vertices
+    xn = torch.cat([xn, on_vertex, torch.tensor([[float("nan"), 0.0, 0.0], [float("inf"), 0.1, 0.2], [1e30, 0.0, 0.0]])])
+    records = []
+    for use in (True, False):
+        lib, native._lib = native._lib, (native._lib if use else None)
+        try:
+            reads = DenseGridReads(DenseGrid(1, (6, 8, 5)))
+            reads.mark(xn[:3000])
+            reads.mark(xn[3000:])
+            records.append((reads._starts.clone(), reads.read.clone()))
+        finally:
+            native._lib = lib
+    assert torch.equal(records[0][0], records[1][0]) and torch.equal(records[0][1], records[1][1])
+    assert records[0][1].any() and not records[0][1].all()

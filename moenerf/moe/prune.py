@@ -44,6 +44,7 @@ import torch
 from torch import Tensor, nn
 
 from moenerf.data.scene import Scene
+from moenerf.fields import native
 from moenerf.fields.encoding import DenseGrid
 from moenerf.metrics.params import count_nonzero
 from moenerf.occupancy import OccupancyGrid
@@ -99,6 +100,12 @@ class DenseGridReads:
         """xn: [P, 3] in [-1, 1]: x indexes the grid's first spatial axis (DenseGrid's layout)."""
         t0 = time.perf_counter()
         xn = xn.detach().reshape(-1, 3)
+        if xn.shape[0] and native.applies(xn):  # the same double arithmetic in one C pass
+            if self._starts is None:
+                self._starts = torch.zeros((27, *self.grid.shape), dtype=torch.bool, device=self._read.device)
+            native.mark_reads(xn, self.grid.shape, READ_TOLERANCE, self._starts)
+            self.seconds += time.perf_counter() - t0
+            return
         xn = xn[torch.isfinite(xn).all(dim=-1)]
         if xn.shape[0]:
             shape = torch.tensor(self.grid.shape, device=xn.device)

@@ -103,6 +103,8 @@ def load() -> ctypes.CDLL | None:
     for fn in (lib.moenerf_trilinear_forward, lib.moenerf_trilinear_backward):
         fn.argtypes = args
         fn.restype = None
+    lib.moenerf_mark_reads.argtypes = args[:5] + [ctypes.c_double, ctypes.c_void_p]
+    lib.moenerf_mark_reads.restype = None
     _lib = lib
     return _lib
 
@@ -170,3 +172,15 @@ def trilinear(xn: Tensor, *grids: Tensor) -> tuple[Tensor, ...]:
     if xn.shape[0] == 0:
         return tuple(xn.new_zeros(0, g.shape[3]) for g in grids)
     return _Trilinear.apply(xn, *grids)
+
+
+def mark_reads(xn: Tensor, shape: tuple[int, int, int], tolerance: float, starts: Tensor) -> None:
+    """The read record's marks (moenerf/moe/prune.py, ``DenseGridReads.mark``) in one C pass:
+    ``starts`` is the contiguous bool [27, nx, ny, nz] of box starts by box shape.  Call only
+    where :func:`applies` holds for ``xn``."""
+    if starts.dtype != torch.bool or not starts.is_contiguous() or tuple(starts.shape) != (27, *shape):
+        raise ValueError("mark_reads: starts must be a contiguous bool tensor [27, nx, ny, nz]")
+    xn = xn.contiguous()
+    nx, ny, nz = shape
+    _lib.moenerf_mark_reads(ctypes.c_void_p(xn.data_ptr()), xn.shape[0], nx, ny, nz, float(tolerance),
+                            ctypes.c_void_p(starts.data_ptr()))

@@ -141,3 +141,32 @@ void moenerf_trilinear_backward(const float *restrict xn, int64_t P, int64_t nx,
         }
     }
 }
+
+/* The read record of an evaluation (moenerf/moe/prune.py, DenseGridReads.mark), the same double
+ * arithmetic as its PyTorch path: per axis u = (x + 1) * 0.5 * (n - 1), the vertices from
+ * lo = max(floor(u - tol), 0) to hi = min(floor(u + tol) + 1, n - 1); a point with lo > hi on
+ * some axis (outside the grid) or a non-finite coordinate marks nothing; else the box's first
+ * vertex is set in the grid of its shape (span 0, 1 or 2 per axis: 27 grids of cells bytes). */
+void moenerf_mark_reads(const float *restrict xn, int64_t P, int64_t nx, int64_t ny, int64_t nz, double tol,
+                        uint8_t *restrict starts) {
+    const int64_t n[3] = {nx, ny, nz};
+    const int64_t cells = nx * ny * nz;
+    for (int64_t p = 0; p < P; ++p) {
+        int64_t lo[3], span[3];
+        int ok = 1;
+        for (int a = 0; a < 3 && ok; ++a) {
+            float x = xn[3 * p + a];
+            if (!isfinite(x)) { ok = 0; break; }
+            double u = ((double)x + 1.0) * 0.5 * (double)(n[a] - 1);
+            double l = floor(u - tol), h = floor(u + tol) + 1.0;
+            int64_t li = l < 0.0 ? 0 : (l > (double)n[a] ? n[a] : (int64_t)l);
+            int64_t hi = h > (double)(n[a] - 1) ? n[a] - 1 : (h < -1.0 ? -1 : (int64_t)h);
+            if (li > hi) ok = 0;
+            lo[a] = li;
+            span[a] = hi - li;
+        }
+        if (!ok) continue;
+        int64_t pattern = (span[0] * 3 + span[1]) * 3 + span[2];
+        starts[pattern * cells + (lo[0] * ny + lo[1]) * nz + lo[2]] = 1;
+    }
+}
