@@ -27,10 +27,6 @@ train:
     steps: 1500
     batch_rays: 1024
     checkpoint_every: 500
-    # resumable checkpoints every 500 steps and every 60 s of training (TrainConfig's
-    # checkpoint_seconds), not also every tenth of the steps: a 130 MB mixture state written
-    # ten times a stage cost ~3 CPU s per finetune; key-neutral, so caches stay valid
-    checkpoint_fraction: 0
     log_every: 50
     occupancy_every: 100
     occupancy_start: 50
@@ -38,7 +34,6 @@ train:
     steps: 750
     batch_rays: 1024
     checkpoint_every: 250
-    checkpoint_fraction: 0
     log_every: 50
     occupancy_every: 100
     occupancy_start: 0
