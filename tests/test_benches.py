@@ -47,29 +47,29 @@ def _bench(script: str, *args: str):
     return out
 
 
-@pytest.mark.slow  # a scene simulated, then three trainings of a few steps in subprocesses: ~40 s
-def test_the_training_step_bench_prints_both_codes_and_their_ratio():
-    out = _bench("bench_train_step.py", "--baseline", "HEAD", "--rounds", "1")
-    rows = [line.split() for line in out.stdout.splitlines() if line.startswith(("working tree", "HEAD "))]
+def _assert_two_codes_and_a_ratio(out, other: str) -> None:
+    """bench_train_step's table: a row for the working tree and one for ``other``, each with a
+    positive CPU time and a PSNR, and the ratio line."""
+    rows = [line.split() for line in out.stdout.splitlines() if line.startswith(("working tree", other))]
     assert len(rows) == 2
     for row in rows:
         cpu_ms, psnr = float(row[-5]), float(row[-3])
         assert cpu_ms > 0 and 0 < psnr < 100
     ratio = float(out.stdout.split("ms: ")[-1].split("x less")[0])
     assert 0.05 < ratio < 20
+
+
+@pytest.mark.slow  # a scene simulated, then three trainings of a few steps in subprocesses: ~40 s
+def test_the_training_step_bench_prints_both_codes_and_their_ratio():
+    out = _bench("bench_train_step.py", "--baseline", "HEAD", "--rounds", "1")
+    _assert_two_codes_and_a_ratio(out, "HEAD ")
 
 
 @pytest.mark.slow  # a scene simulated, then two trainings of a few steps at once: ~30 s
 def test_the_training_step_bench_compares_the_native_lookups_with_the_torch_path():
     out = _bench("bench_train_step.py", "--native", "--together", "--rounds", "1")
-    rows = [line.split() for line in out.stdout.splitlines() if line.startswith(("working tree", "native off"))]
-    assert len(rows) == 2
-    for row in rows:
-        cpu_ms, psnr = float(row[-5]), float(row[-3])
-        assert cpu_ms > 0 and 0 < psnr < 100
+    _assert_two_codes_and_a_ratio(out, "native off")
     assert "run together" in out.stdout
-    ratio = float(out.stdout.split("ms: ")[-1].split("x less")[0])
-    assert 0.05 < ratio < 20
 
 
 def test_the_training_step_bench_refuses_native_with_a_baseline():

@@ -241,7 +241,7 @@ def lookup_grids(xn: Tensor, *grids: DenseGrid) -> tuple[Tensor, ...]:
     evaluation's read record) is called as a module, so its hooks see the lookup."""
     same = all(g.shape == grids[0].shape for g in grids)
     hooked = any(g._forward_pre_hooks or g._forward_hooks for g in grids)
-    if len(grids) > 1 and same and not hooked and xn.shape[0] and native.applies(xn, *(g.grid for g in grids)):
+    if len(grids) > 1 and same and not hooked and native.applies(xn, *(g.grid for g in grids)):
         return native.trilinear(xn, *(g.grid.view(*g.shape, g.channels) for g in grids))
     return tuple(g(xn) for g in grids)
 

@@ -302,7 +302,7 @@ class DenseTable(nn.Module):
         applies; a read record that wrapped :meth:`corners` still gets the stencils, and the
         values come from the same pass as without it (a pruned render must equal the recorded)."""
         xn = xn.to(self.table.dtype)
-        if xn.shape[0] and native.applies(xn, self.table):
+        if native.applies(xn, self.table):
             if "corners" in self.__dict__:  # an instance attribute: a read record's wrapper
                 self.corners(xn)
             inside = (xn.abs() <= 1.0).all(dim=-1).to(xn.dtype)

@@ -100,9 +100,9 @@ class DenseGridReads:
         """xn: [P, 3] in [-1, 1]: x indexes the grid's first spatial axis (DenseGrid's layout)."""
         t0 = time.perf_counter()
         xn = xn.detach().reshape(-1, 3)
+        if self._starts is None:
+            self._starts = torch.zeros((27, *self.grid.shape), dtype=torch.bool, device=self._read.device)
         if xn.shape[0] and native.applies(xn):  # the same double arithmetic in one C pass
-            if self._starts is None:
-                self._starts = torch.zeros((27, *self.grid.shape), dtype=torch.bool, device=self._read.device)
             native.mark_reads(xn, self.grid.shape, READ_TOLERANCE, self._starts)
             self.seconds += time.perf_counter() - t0
             return
@@ -110,8 +110,6 @@ class DenseGridReads:
         if xn.shape[0]:
             shape = torch.tensor(self.grid.shape, device=xn.device)
             strides = torch.tensor([self.grid.shape[1] * self.grid.shape[2], self.grid.shape[2], 1], device=xn.device)
-            if self._starts is None:
-                self._starts = torch.zeros((27, *self.grid.shape), dtype=torch.bool, device=self._read.device)
             flat = self._starts.view(-1)
             cells = self._read.numel()
             for s in range(0, xn.shape[0], _MARK_CHUNK):

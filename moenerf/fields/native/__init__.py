@@ -35,7 +35,9 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 SOURCE = Path(__file__).with_name("trilinear.c")
-FLAGS = ("-O3", "-shared", "-fPIC", "-std=c99")
+# no fused multiply-adds (clang contracts even in ISO C modes): the read record must repeat the
+# PyTorch path's separately rounded double operations exactly
+FLAGS = ("-O3", "-shared", "-fPIC", "-std=c99", "-ffp-contract=off")
 
 _lib: ctypes.CDLL | None = None
 _tried = False
