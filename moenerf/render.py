@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 
 from moenerf.cameras import ray_aabb_intersect
+from moenerf.fields import native
 
 # Optical depth above which a sample is opaque to float64 precision (exp(-800) == 0);
 # clamping keeps sigma=inf or 1e30 finite without changing a rendered value.
@@ -94,6 +95,22 @@ def step_from_voxels(aabb: Tensor, grid_shape: list[int] | tuple[int, ...], rati
     return float(voxel) * ratio
 
 
+def _ray_spans(origins: Tensor, dirs: Tensor, aabb: Tensor, near: float, far: float, step: float,
+               max_samples: int, jitter: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Each ray's first sample start (with its jitter), its end, and its sample count [R]."""
+    if step <= 0:
+        raise ValueError(f"step size must be positive, got {step}")
+    t_box_near, t_box_far = ray_aabb_intersect(origins, dirs, aabb.to(origins.dtype))
+    t_start = t_box_near.clamp(min=near)
+    t_end = t_box_far.clamp(max=far)
+    if jitter is not None:
+        t_start = t_start + jitter.to(t_start.dtype) * step
+    length = (t_end - t_start).clamp(min=0)
+    counts = torch.ceil(length / step).clamp(max=max_samples).to(torch.long)
+    counts = torch.where(length > 0, counts, torch.zeros_like(counts))
+    return t_start, t_end, counts
+
+
 def sample_uniform(
     origins: Tensor,
     dirs: Tensor,
@@ -109,17 +126,8 @@ def sample_uniform(
     A ray that misses the box gets no sample.  ``jitter`` ([R] in [0, 1)) shifts each
     ray's samples by a fraction of a step (training-time anti-aliasing).
     """
-    if step <= 0:
-        raise ValueError(f"step size must be positive, got {step}")
+    t_start, t_end, counts = _ray_spans(origins, dirs, aabb, near, far, step, max_samples, jitter)
     num_rays = origins.shape[0]
-    t_box_near, t_box_far = ray_aabb_intersect(origins, dirs, aabb.to(origins.dtype))
-    t_start = t_box_near.clamp(min=near)
-    t_end = t_box_far.clamp(max=far)
-    if jitter is not None:
-        t_start = t_start + jitter.to(t_start.dtype) * step
-    length = (t_end - t_start).clamp(min=0)
-    counts = torch.ceil(length / step).clamp(max=max_samples).to(torch.long)
-    counts = torch.where(length > 0, counts, torch.zeros_like(counts))
     total = int(counts.sum())
     ray_ids = torch.repeat_interleave(torch.arange(num_rays, device=origins.device), counts)
     starts = torch.cumsum(counts, 0) - counts
@@ -133,6 +141,34 @@ def sample_uniform(
     sample_dirs = dirs.index_select(0, ray_ids)
     positions = origins.index_select(0, ray_ids) + sample_dirs * t_mid[:, None]
     return Samples(positions, sample_dirs, ray_ids, t_mid, deltas, num_rays)
+
+
+def sample_occupied(
+    origins: Tensor,
+    dirs: Tensor,
+    aabb: Tensor,
+    near: float,
+    far: float,
+    step: float,
+    max_samples: int = 1024,
+    jitter: Tensor | None = None,
+    occupancy=None,
+) -> Samples:
+    """:func:`sample_uniform`'s samples that ``occupancy`` (an
+    :class:`~moenerf.occupancy.OccupancyGrid`, or None for all) keeps.  On the CPU one native
+    pass (moenerf/fields/native/render.c) generates and filters them, writing only the kept
+    samples, with the same float operations, so the same values; elsewhere, or without the
+    native library, :func:`sample_uniform` then the grid's query."""
+    occupied = box = None
+    if occupancy is not None:
+        occupied, box = occupancy.occupied, occupancy.aabb
+    if native.applies_to_rays(origins, dirs, occupied, box):
+        t_start, t_end, counts = _ray_spans(origins, dirs, aabb, near, far, step, max_samples, jitter)
+        return Samples(*native.sample_occupied(origins, dirs, t_start, t_end, counts, step, occupied, box), origins.shape[0])
+    samples = sample_uniform(origins, dirs, aabb, near, far, step, max_samples, jitter)
+    if occupancy is not None and len(samples):
+        samples = samples.select(occupancy.query(samples.positions))
+    return samples
 
 
 def optical_depth(sigma: Tensor, deltas: Tensor) -> Tensor:
@@ -159,6 +195,13 @@ def segmented_exclusive_sum(values: Tensor, ray_ids: Tensor, num_rays: int) -> T
     """
     if values.numel() == 0:
         return values.clone()
+    if native.applies_to_sums(values, ray_ids):  # one C pass, the same additions in the same order
+        return native.segment_exclusive_sum(values, ray_ids)
+    return _segmented_exclusive_sum_table(values, ray_ids, num_rays)
+
+
+def _segmented_exclusive_sum_table(values: Tensor, ray_ids: Tensor, num_rays: int) -> Tensor:
+    """:func:`segmented_exclusive_sum` in PyTorch operations (the table)."""
     counts = torch.bincount(ray_ids, minlength=num_rays)
     columns = torch.arange(int(counts.max()) + 1, device=values.device)
     filled = columns[None, :] < counts[:, None]  # [R, W]: column k holds the ray's sample k
@@ -227,11 +270,9 @@ def render_rays(
     jitter: Tensor | None = None,
 ) -> RenderOutput:
     """Sample, skip, evaluate the field on what is left, composite."""
-    samples = sample_uniform(
-        origins, dirs, field.aabb, settings.near, settings.far, settings.step_size, settings.max_samples, jitter
+    samples = sample_occupied(
+        origins, dirs, field.aabb, settings.near, settings.far, settings.step_size, settings.max_samples, jitter, occupancy
     )
-    if occupancy is not None and len(samples):
-        samples = samples.select(occupancy.query(samples.positions))
     samples = skip_empty(field, samples, settings.skip_threshold)
     rgb, sigma = field(samples.positions, samples.directions)
     return composite(rgb, sigma, samples, settings.background)

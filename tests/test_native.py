@@ -138,20 +138,20 @@ def test_a_failed_build_warns_once_and_falls_back(tmp_path):
     done = _probe({"CC": str(fake), "MOENERF_NATIVE_DIR": str(tmp_path / "lib")})
     assert done.returncode == 0, done.stderr
     first, second = done.stdout.splitlines()
-    assert first.startswith("False building trilinear.c failed: cc-fails failed: fatal: no")
+    assert first.startswith("False building trilinear.c, render.c failed: cc-fails failed: fatal: no")
     assert second == "1.0"
-    assert done.stderr.count("native trilinear lookups unavailable") == 1
+    assert done.stderr.count("native kernels unavailable") == 1
 
 
 @needs_native
 def test_the_build_is_kept_and_reused(tmp_path):
     env = {"MOENERF_NATIVE_DIR": str(tmp_path)}
     assert _probe(env).stdout.startswith("True None")
-    built = list(tmp_path.glob("libmoenerf_trilinear-*.so"))
+    built = list(tmp_path.glob("libmoenerf_native-*.so"))
     assert len(built) == 1
     stamp = built[0].stat().st_mtime_ns
     assert _probe(env).stdout.startswith("True None")
-    assert [p.stat().st_mtime_ns for p in tmp_path.glob("libmoenerf_trilinear-*.so")] == [stamp]
+    assert [p.stat().st_mtime_ns for p in tmp_path.glob("libmoenerf_native-*.so")] == [stamp]
 
 
 @needs_native

@@ -40,18 +40,25 @@ def _positional_encoding_2d(x: Tensor, num_freqs: int) -> Tensor:
     p, dim = x.shape
     span = dim * num_freqs
     out = x.new_empty(p, dim * (1 + 2 * num_freqs))
-    out[:, :dim] = x
-    sin = out[:, dim : dim + span].view(p, dim, num_freqs)
-    cos = out[:, dim + span :].view(p, dim, num_freqs)
     one = x.new_ones(())
+    sines, cosines = [], []
     for l in range(num_freqs):
         if l % _PE_RESTART == 0:  # evaluated directly: the recurrence's error starts over
             scaled = x * 2.0**l if l else x
             s, c = torch.sin(scaled), torch.cos(scaled)
         else:
             s, c = torch.mul(s, c).mul_(2.0), torch.addcmul(one, s, s, value=-2.0)
-        sin[:, :, l] = s
-        cos[:, :, l] = c
+        sines.append(s)
+        cosines.append(c)
+    if native.applies_to_encoding(x, out):  # the copies into the strided columns in one C pass
+        native.encoding_rows(x, sines, cosines, out)
+        return out
+    out[:, :dim] = x
+    sin = out[:, dim : dim + span].view(p, dim, num_freqs)
+    cos = out[:, dim + span :].view(p, dim, num_freqs)
+    for l in range(num_freqs):
+        sin[:, :, l] = sines[l]
+        cos[:, :, l] = cosines[l]
     return out
 
 

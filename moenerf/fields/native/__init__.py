@@ -1,4 +1,7 @@
-"""Native (C) trilinear lookups of dense grids for the CPU, with a pure-PyTorch fallback.
+"""Native (C) kernels for the CPU, each with a pure-PyTorch fallback: trilinear lookups of dense
+grids (``trilinear.c``), and the renderer's ray sampling through an occupancy grid and per-ray
+exclusive sums (``render.c``, :func:`sample_occupied`, :func:`segment_exclusive_sum`: the
+PyTorch path's operations in the same order, so the same values).
 
 A dense expert's two lookups per point -- the density grid (one channel, ``grid_sample``) and
 the 12-channel feature grid (``embedding_bag`` forward, a sort and eight weighted bags
@@ -10,7 +13,7 @@ differs (``tests/test_native.py`` compares the two).
 
 The library is compiled on first use with the C compiler (``$CC``, else ``cc`` or ``gcc``;
 about a second) into ``$MOENERF_NATIVE_DIR`` (default ``~/.cache/moenerf/native``), under a
-name keyed by the source, the flags, the compiler and the machine, and loaded with ctypes.
+name keyed by the sources, the flags, the compiler and the machine, and loaded with ctypes.
 ``make setup`` builds it; ``python -m moenerf.fields.native`` does too and says which path
 runs.  Without a compiler, or with ``MOENERF_NATIVE=0``, :func:`available` is False and
 callers keep the PyTorch path (one warning says why, when building failed).
@@ -34,7 +37,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-SOURCE = Path(__file__).with_name("trilinear.c")
+SOURCES = tuple(Path(__file__).with_name(n) for n in ("trilinear.c", "render.c"))
 # no fused multiply-adds (clang contracts even in ISO C modes): the read record must repeat the
 # PyTorch path's separately rounded double operations exactly
 FLAGS = ("-O3", "-shared", "-fPIC", "-std=c99", "-ffp-contract=off")
@@ -55,12 +58,12 @@ def library_path(cc: str) -> Path:
     """Where the library for this source, these flags, this compiler and machine is kept."""
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout.splitlines()[:1]
     key = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), cc.encode(), "".join(version).encode(),
+    for part in (*(src.read_bytes() for src in SOURCES), " ".join(FLAGS).encode(), cc.encode(), "".join(version).encode(),
                  platform.machine().encode()):
         key.update(part)
         key.update(b"\0")
     root = Path(os.environ.get("MOENERF_NATIVE_DIR") or Path.home() / ".cache" / "moenerf" / "native")
-    return root / f"libmoenerf_trilinear-{key.hexdigest()[:16]}.so"
+    return root / f"libmoenerf_native-{key.hexdigest()[:16]}.so"
 
 
 def _build(cc: str, target: Path) -> None:
@@ -68,7 +71,7 @@ def _build(cc: str, target: Path) -> None:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
     try:
-        done = subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], capture_output=True, text=True, timeout=300)
+        done = subprocess.run([cc, *FLAGS, "-o", tmp, *map(str, SOURCES), "-lm"], capture_output=True, text=True, timeout=300)
         if done.returncode != 0:
             raise RuntimeError(f"{Path(cc).name} failed: {done.stderr.strip().splitlines()[-1] if done.stderr.strip() else done.returncode}")
         os.replace(tmp, target)  # atomic: a concurrent process loads a whole file or builds its own
@@ -96,8 +99,8 @@ def load() -> ctypes.CDLL | None:
             _build(cc, target)
         lib = ctypes.CDLL(str(target))
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-        _reason = f"building {SOURCE.name} failed: {exc}"
-        warnings.warn(f"moenerf: native trilinear lookups unavailable ({_reason}); using the PyTorch path", stacklevel=2)
+        _reason = f"building {', '.join(src.name for src in SOURCES)} failed: {exc}"
+        warnings.warn(f"moenerf: native kernels unavailable ({_reason}); using the PyTorch path", stacklevel=2)
         return None
     ptrs = ctypes.POINTER(ctypes.c_void_p)
     args = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
@@ -107,6 +110,14 @@ def load() -> ctypes.CDLL | None:
         fn.restype = None
     lib.moenerf_mark_reads.argtypes = args[:5] + [ctypes.c_double, ctypes.c_void_p]
     lib.moenerf_mark_reads.restype = None
+    vp, i64 = ctypes.c_void_p, ctypes.c_int64
+    lib.moenerf_sample_occupied.argtypes = [vp, vp, vp, vp, vp, i64, ctypes.c_float, vp, i64, vp, vp, vp, vp, vp, vp, vp]
+    lib.moenerf_sample_occupied.restype = i64
+    lib.moenerf_encoding_rows.argtypes = [i64, i64, i64, vp, ptrs, ptrs, vp]
+    lib.moenerf_encoding_rows.restype = None
+    for fn in (lib.moenerf_segment_exclusive_sum, lib.moenerf_segment_exclusive_sum_backward):
+        fn.argtypes = [vp, vp, i64, vp]
+        fn.restype = None
     _lib = lib
     return _lib
 
@@ -186,3 +197,97 @@ def mark_reads(xn: Tensor, shape: tuple[int, int, int], tolerance: float, starts
     nx, ny, nz = shape
     _lib.moenerf_mark_reads(ctypes.c_void_p(xn.data_ptr()), xn.shape[0], nx, ny, nz, float(tolerance),
                             ctypes.c_void_p(starts.data_ptr()))
+
+
+def _ptr(t: Tensor | None) -> ctypes.c_void_p:
+    return ctypes.c_void_p(t.data_ptr() if t is not None else None)
+
+
+def sample_occupied(origins: Tensor, dirs: Tensor, t_start: Tensor, t_end: Tensor, counts: Tensor, step: float,
+                    occupied: Tensor | None = None, box: Tensor | None = None) -> tuple[Tensor, ...]:
+    """The packed samples of :func:`moenerf.render.sample_uniform` from the rays' spans (``t_start``
+    with any jitter, ``t_end``, ``counts``), minus those an occupancy grid (``occupied``: bool
+    [r, r, r] over ``box`` [2, 3]) leaves out, in one C pass: (positions, directions, ray_ids,
+    t, deltas).  Call only where :func:`applies_to_rays`."""
+    origins, dirs = origins.contiguous(), dirs.contiguous()
+    t_start, t_end, counts = t_start.contiguous(), t_end.contiguous(), counts.contiguous()
+    total = int(counts.sum())
+    positions, out_dirs = origins.new_empty(total, 3), origins.new_empty(total, 3)
+    ray_ids = counts.new_empty(total)
+    t, deltas = origins.new_empty(total), origins.new_empty(total)
+    if occupied is not None:
+        occupied = occupied.contiguous()
+        box = box.detach().to(torch.float32).contiguous()
+    res = int(occupied.shape[0]) if occupied is not None else 0
+    n = _lib.moenerf_sample_occupied(
+        _ptr(origins), _ptr(dirs), _ptr(t_start), _ptr(t_end), _ptr(counts), origins.shape[0], float(step),
+        _ptr(occupied), res, _ptr(box[0] if box is not None else None), _ptr(box[1] if box is not None else None),
+        _ptr(positions), _ptr(out_dirs), _ptr(ray_ids), _ptr(t), _ptr(deltas))
+    return positions[:n], out_dirs[:n], ray_ids[:n], t[:n], deltas[:n]
+
+
+def applies_to_rays(origins: Tensor, dirs: Tensor, occupied: Tensor | None = None, box: Tensor | None = None) -> bool:
+    """Whether :func:`sample_occupied` can serve these rays: CPU float32 rays, a CPU bool grid of
+    three equal sides over a CPU box."""
+    if any(t.device.type != "cpu" or t.dtype != torch.float32 for t in (origins, dirs)):
+        return False
+    if occupied is not None:
+        if occupied.device.type != "cpu" or occupied.dtype != torch.bool or occupied.dim() != 3:
+            return False
+        if len(set(occupied.shape)) != 1 or box is None or box.device.type != "cpu" or tuple(box.shape) != (2, 3):
+            return False
+    return available()
+
+
+class _SegmentExclusiveSum(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, values: Tensor, ray_ids: Tensor) -> Tensor:
+        values, ray_ids = values.contiguous(), ray_ids.contiguous()
+        out = torch.empty_like(values)
+        _lib.moenerf_segment_exclusive_sum(_ptr(values), _ptr(ray_ids), values.shape[0], _ptr(out))
+        ctx.save_for_backward(ray_ids)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g: Tensor):
+        (ray_ids,) = ctx.saved_tensors
+        g = g.contiguous()
+        out = torch.empty_like(g)
+        _lib.moenerf_segment_exclusive_sum_backward(_ptr(g), _ptr(ray_ids), g.shape[0], _ptr(out))
+        return out, None
+
+
+def segment_exclusive_sum(values: Tensor, ray_ids: Tensor) -> Tensor:
+    """:func:`moenerf.render.segmented_exclusive_sum` of float64 ``values`` [S] (``ray_ids`` [S]
+    int64, sorted) in one C pass, differentiable in the values.  Call only where
+    :func:`applies_to_sums`."""
+    return _SegmentExclusiveSum.apply(values, ray_ids)
+
+
+def applies_to_sums(values: Tensor, ray_ids: Tensor) -> bool:
+    """CPU float64 values [S] and CPU int64 ray ids [S]."""
+    if values.device.type != "cpu" or values.dtype != torch.float64 or values.dim() != 1:
+        return False
+    if ray_ids.device.type != "cpu" or ray_ids.dtype != torch.int64 or ray_ids.shape != values.shape:
+        return False
+    return available()
+
+
+def encoding_rows(x: Tensor, sins: list[Tensor], coss: list[Tensor], out: Tensor) -> None:
+    """Write ``out`` [P, D * (1 + 2L)] as [x, sines, cosines] in the layout of
+    :func:`moenerf.fields.encoding.positional_encoding` from ``x`` and the L sines and cosines,
+    each [P, D], in one pass (copies only).  Call only where :func:`applies_to_encoding`."""
+    parts = [t.contiguous() for t in (x, *sins, *coss)]
+    p, d, n = x.shape[0], x.shape[1], len(sins)
+    _lib.moenerf_encoding_rows(p, d, n, _ptr(parts[0]), _pointers(parts[1 : 1 + n]), _pointers(parts[1 + n :]),
+                               _ptr(out))
+
+
+def applies_to_encoding(x: Tensor, out: Tensor) -> bool:
+    """CPU float32 ``x`` [P, D] and a contiguous CPU float32 ``out``."""
+    if x.device.type != "cpu" or x.dtype != torch.float32 or x.dim() != 2:
+        return False
+    if out.device.type != "cpu" or out.dtype != torch.float32 or not out.is_contiguous():
+        return False
+    return available()

@@ -1,4 +1,4 @@
-"""``python -m moenerf.fields.native``: build the native lookups (if needed) and say which path runs."""
+"""``python -m moenerf.fields.native``: build the native library (lookups, sampling, sums; if needed) and say which path runs."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from moenerf.fields import native
 def main() -> int:
     lib = native.load()
     if lib is None:
-        print(f"moenerf native lookups: not in use ({native.reason()}); the PyTorch path runs")
+        print(f"moenerf native kernels: not in use ({native.reason()}); the PyTorch path runs")
         return 0
-    print(f"moenerf native lookups: in use ({lib._name})")
+    print(f"moenerf native kernels: in use ({lib._name})")
     return 0
 
 
