@@ -90,6 +90,21 @@ def _warm_worker() -> None:
     from moenerf.fields import native
 
     native.load()  # built (about a second) or loaded here, not in a stage's clock
+    # MLflow's client and SQL store (about 1.6 s of imports): the store itself is opened by
+    # _warm_tracking, once the parent has made it
+    import mlflow  # noqa: F401
+    import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
+
+
+def _warm_tracking(tracking: dict[str, Any]) -> None:
+    """Open the tracking store in this worker: a process's first MLflow client builds its store
+    (the SQLAlchemy engine and the schema check: 0.2 s against a SQLite file once
+    :func:`_warm_worker` has imported MLflow, 2.7 s with the imports), which would otherwise
+    delay the worker's first stage.  Run once the parent has made the store and the
+    experiment (a worker must not create the database the parent is creating)."""
+    from pipelines.tracking import Tracker
+
+    Tracker(tracking).experiment_id
 
 
 def _stage_in_worker(spec: dict[str, Any], inputs: dict[str, dict[str, Any]], workdir: str, tracking, cache: bool,
@@ -128,6 +143,15 @@ class StagePool:
         # the pool starts a worker for each task no idle worker takes: a no-op each starts them all now
         for _ in range(jobs):
             self.pool.submit(_ready)
+
+    def warm_tracking(self, tracking: dict[str, Any] | None) -> list:
+        """Have the workers open the tracking store now (:func:`_warm_tracking`), one task each,
+        queued before the first stage, so a worker takes it before any stage; returns the tasks'
+        futures (none without tracking).  A warm-up that fails is left to the stages, whose own
+        tracking calls then fail with the reason."""
+        if not tracking:
+            return []
+        return [self.pool.submit(_warm_tracking, tracking) for _ in range(self.jobs)]
 
     def __enter__(self) -> "StagePool":
         return self

@@ -234,6 +234,13 @@ def run_pipeline(cfg: dict[str, Any], workdir: str | Path | None = None, *, pare
     # with jobs > 1 the workers start first: they warm up while the MLflow run is made
     with StagePool(jobs, board is not None) if jobs > 1 else contextlib.nullcontext() as workers:
         t0 = time.perf_counter()
+        if jobs > 1 and tracking:
+            from pipelines.tracking import Tracker
+
+            # the store and the experiment exist once this returns: the workers open the store
+            # (seconds each) while this process makes the pipeline's run and logs its files
+            Tracker(tracking).experiment_id
+            workers.warm_tracking(tracking)
         run_id = start_pipeline_run(cfg, plan, tracking, parent_run_id=parent, run_name=name, extra_artifacts=extra_artifacts)
         stage_tracking = {**tracking, "parent_run_id": run_id} if tracking else None
         if run_id:

@@ -294,3 +294,28 @@ def test_a_stage_worker_ends_when_the_pipeline_process_is_killed(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_the_workers_open_the_tracking_store_before_their_first_stage(mlflow_template, tmp_path, monkeypatch):
+    """A worker's first MLflow client builds its store (seconds on SQLite): warm_tracking has each
+    worker do that once the pipeline's run exists, so the first stages do not start late."""
+    import pipelines.executor as executor
+    from pipelines.tracking import Tracker, resolve_tracking
+
+    monkeypatch.setattr(executor, "MP_START_METHOD", "fork")
+    tracking = resolve_tracking(sqlite_tracking(mlflow_template, tmp_path), tmp_path)
+    parent = Tracker(tracking)
+    run_id = parent.start_run("pipeline:test")  # what the parent has made when it warms the workers
+    with executor.StagePool(2, with_queue=False) as workers:
+        assert workers.warm_tracking(None) == []  # tracking off: nothing to open
+        warm = workers.warm_tracking(tracking)
+        assert len(warm) == 2 and [f.result(timeout=120) for f in warm] == [None, None]  # ran, and did not fail
+        assert workers.pool.submit(_experiment_id, tracking).result(timeout=120) == parent.experiment_id
+    assert [e.name for e in parent.client.search_experiments()].count(tracking["experiment"]) == 1
+    assert parent.client.get_run(run_id).info.status == "RUNNING"  # the warm-up wrote nothing to the run
+
+
+def _experiment_id(tracking) -> str:
+    from pipelines.tracking import Tracker
+
+    return Tracker(tracking).experiment_id
