@@ -3,6 +3,9 @@ mask): a boolean voxel grid over the box, refreshed from a field's density."""
 
 from __future__ import annotations
 
+import weakref
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -105,3 +108,45 @@ class OccupancyGrid:
         grid.occupied = state["occupied"].clone()
         grid.carved = None if state.get("carved") is None else state["carved"].clone()
         return grid
+
+
+class ObjectCache:
+    """The last few results computed from an object (a scene, a split) and a hashable key: a result is
+    reused for the same object -- the same one, held by a weak reference, so a cache entry keeps no
+    images alive and a new object at a freed address cannot match -- and an equal key."""
+
+    def __init__(self, kept: int = 4) -> None:
+        self.kept = kept
+        self.entries: list[tuple[weakref.ref, Any, Any]] = []
+
+    def get(self, obj, key):
+        for held, k, value in self.entries:
+            if held() is obj and k == key:
+                return value
+        return None
+
+    def put(self, obj, key, value) -> None:
+        self.entries = [e for e in self.entries if e[0]() is not None][: self.kept - 1]
+        self.entries.insert(0, (weakref.ref(obj), key, value))
+
+
+# The carvings of this process: a carving is a function of the views and the grid alone, and the
+# stages of one pipeline that a worker runs carve the same training views into the same box.
+_CARVINGS = ObjectCache()
+
+
+def carved_grid(aabb: Tensor, resolution: int, split, threshold: float) -> OccupancyGrid:
+    """A new grid over ``aabb`` carved from the views of ``split`` (:meth:`OccupancyGrid.carve`
+    with its c2w, alphas, focal and principal point).  The carving is kept for the process and
+    reused for the same split object, box, resolution and threshold (the grid returned is a new
+    one each time: its ``occupied`` is a copy; ``carved`` is shared, and nothing writes to it)."""
+    key = (tuple(aabb.detach().cpu().flatten().tolist()), int(resolution), float(threshold))
+    grid = OccupancyGrid(aabb, resolution)
+    carved = _CARVINGS.get(split, key)
+    if carved is not None:
+        grid.carved = carved.to(grid.occupied.device)
+        grid.occupied = grid.occupied & grid.carved
+        return grid
+    grid.carve(split.c2w, split.alphas, split.focal, threshold, split.principal)
+    _CARVINGS.put(split, key, grid.carved)
+    return grid

@@ -39,7 +39,7 @@ from torch import Tensor
 
 from moenerf.config import BOX_MODES, TrainConfig, check_aabb
 from moenerf.data.scene import Scene
-from moenerf.occupancy import OccupancyGrid
+from moenerf.occupancy import ObjectCache, OccupancyGrid
 
 # carving uses at most this many training views (evenly spaced): the hull of 50 views around
 # the scene is as tight as that of 100 for the box's purpose, at half the cost
@@ -92,6 +92,10 @@ def carved_box(scene: Scene, search: Tensor, resolution: int = 64, threshold: fl
     return box.float(), "carved"
 
 
+# the carved boxes this process found: a box is a function of the scene and the box settings alone
+_BOXES = ObjectCache()
+
+
 def scene_box(scene: Scene, cfg: TrainConfig | None = None, override: Any = None) -> tuple[Tensor, dict[str, Any]]:
     """The box a field for ``scene`` is built over, and a record of how it was found (for
     ``results.json``).  ``override`` (a [2, 3] box; ``cfg.aabb`` when None) wins over ``cfg.box``."""
@@ -108,7 +112,12 @@ def scene_box(scene: Scene, cfg: TrainConfig | None = None, override: Any = None
     elif cfg.box == "cube":
         box, record["source"] = camera_cube(scene), "cameras"
     elif cfg.box == "carve":
-        box, why = carved_box(scene, data_box, cfg.box_resolution, cfg.carve_threshold, cfg.box_padding)
+        key = (tuple(data_box.flatten().tolist()), cfg.box_resolution, cfg.carve_threshold, cfg.box_padding)
+        found = _BOXES.get(scene, key)  # every expert of a mixture finds the same box
+        if found is None:
+            found = carved_box(scene, data_box, cfg.box_resolution, cfg.carve_threshold, cfg.box_padding)
+            _BOXES.put(scene, key, found)
+        box, why = found[0].clone() if found[0] is not None else None, found[1]
         record.update(source=why, resolution=cfg.box_resolution, padding=cfg.box_padding)
         if box is None:
             box = data_box

@@ -27,7 +27,7 @@ from moenerf.fields.checkpoint import CheckpointError, field_from_payload_record
 from moenerf.guards import NonFiniteError, check_finite_field, gradient_problem, step_problem
 from moenerf.losses import photometric_loss
 from moenerf.metrics.image import psnr_from_mse
-from moenerf.occupancy import OccupancyGrid
+from moenerf.occupancy import OccupancyGrid, carved_grid
 from moenerf.render import RenderSettings, render_rays, step_from_voxels
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -167,8 +167,7 @@ def train_field(
         split = scene.split("train")
         # carving projects world points through the cameras: not for a box in NDC space
         if split.ndc_near is None and bool((split.alphas <= cfg.carve_threshold).any()):
-            occupancy = OccupancyGrid(field.aabb, cfg.occupancy_resolution)
-            occupancy.carve(split.c2w, split.alphas, split.focal, cfg.carve_threshold, split.principal)
+            occupancy = carved_grid(field.aabb, cfg.occupancy_resolution, split, cfg.carve_threshold)
     field.train()
 
     origins, dirs, target = training_rays(scene, field.aabb, device)

@@ -94,3 +94,52 @@ def test_carving_projects_through_the_principal_point():
     centred = OccupancyGrid(AABB, 16)
     centred.carve(c2w, alphas, focal)
     assert not centred.query(axis).any()
+
+
+def test_a_carving_is_reused_for_the_same_views_and_box_only(monkeypatch):
+    from scenes import make_scene
+
+    import moenerf.occupancy as occ
+
+    scene = make_scene(n_train=6, n_test=1, size=20)
+    split = scene.split("train")
+    calls = []
+    carve = OccupancyGrid.carve
+    monkeypatch.setattr(OccupancyGrid, "carve", lambda self, *a, **k: calls.append(1) or carve(self, *a, **k))
+    monkeypatch.setattr(occ, "_CARVINGS", occ.ObjectCache())
+    first = occ.carved_grid(scene.aabb, 16, split, 0.02)
+    assert len(calls) == 1 and 0 < float(first.occupied.float().mean()) < 1
+    first.occupied[:] = False  # a trainer's refresh writes its own grid, not the kept carving
+    again = occ.carved_grid(scene.aabb, 16, split, 0.02)
+    assert len(calls) == 1
+    fresh = OccupancyGrid(scene.aabb, 16)
+    fresh.carve(split.c2w, split.alphas, split.focal, 0.02, split.principal)
+    assert torch.equal(again.occupied, fresh.occupied) and torch.equal(again.carved, fresh.carved)
+    occ.carved_grid(scene.aabb, 16, split, 0.05)  # another threshold
+    occ.carved_grid(scene.aabb * 0.9, 16, split, 0.02)  # another box
+    occ.carved_grid(scene.aabb, 12, split, 0.02)  # another resolution
+    other = make_scene(n_train=6, n_test=1, size=20).split("train")  # equal views, another object
+    occ.carved_grid(scene.aabb, 16, other, 0.02)
+    assert len(calls) == 6  # each carved anew (the fresh grid above is the fifth call)
+
+
+def test_the_kept_carvings_do_not_keep_a_split_alive():
+    import gc
+    import weakref
+
+    from scenes import make_scene
+
+    from moenerf.occupancy import ObjectCache
+
+    cache = ObjectCache(kept=2)
+    split = make_scene(n_train=2, n_test=1, size=8).split("train")
+    cache.put(split, "k", 1)
+    assert cache.get(split, "k") == 1 and cache.get(split, "other") is None
+    ref = weakref.ref(split)
+    del split
+    gc.collect()
+    assert ref() is None
+    a, b, c = (make_scene(n_train=2, n_test=1, size=8).split("train") for _ in range(3))
+    for i, s in enumerate((a, b, c)):
+        cache.put(s, "k", i)
+    assert cache.get(a, "k") is None and cache.get(b, "k") == 1 and cache.get(c, "k") == 2  # the last two kept

@@ -179,3 +179,19 @@ def test_a_mixture_s_experts_and_gate_share_one_box(tabletop):
     other = build_field("dense", aabb=CUBE, num_voxels=16**3, upsample_steps=[])
     with pytest.raises(ValueError, match="the experts' scene boxes differ"):
         build_moe([*experts, other], {"top_k": 1})
+
+
+def test_the_carved_box_is_found_once_per_scene_and_settings(tabletop, monkeypatch):
+    import moenerf.scenebox as sb
+    from moenerf.occupancy import ObjectCache
+
+    calls = []
+    monkeypatch.setattr(sb, "_BOXES", ObjectCache())
+    monkeypatch.setattr(sb, "carved_box", lambda *a, **k: calls.append(1) or carved_box(*a, **k))
+    box, record = scene_box(tabletop, TrainConfig(**FAST))
+    box[:] = 0.0  # the caller's copy
+    again, record_again = scene_box(tabletop, TrainConfig(**FAST))
+    assert len(calls) == 1 and record_again == record
+    assert torch.equal(again, carved_box(tabletop, tabletop.aabb.float(), 32, 0.02, TrainConfig().box_padding)[0])
+    scene_box(tabletop, TrainConfig(**{**FAST, "box_padding": 0.1}))  # other settings: found anew
+    assert len(calls) == 2
