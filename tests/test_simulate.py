@@ -388,6 +388,17 @@ def test_simulate_is_deterministic(tmp_path):
     assert _digest(a) == _digest(b) and len(_digest(a)) == 3 + 2 + 1 + 2
 
 
+@pytest.mark.parametrize("format", ["blender", "llff"])
+def test_the_views_rendered_in_threads_are_the_same_bytes(tmp_path, format):
+    # each view is rendered on its own (one BLAS thread each): the count of view threads changes
+    # when a view is rendered, not what it holds, nor the order the views are written in
+    one = simulate(_tiny_spec(), tmp_path / "one", format=format, workers=1)
+    three = simulate(_tiny_spec(), tmp_path / "three", format=format, workers=3)
+    assert _digest(one) == _digest(three) and len(_digest(one)) >= 3
+    with pytest.raises(ValueError, match="workers must be a positive integer, got 0"):
+        simulate(_tiny_spec(), tmp_path / "none", workers=0)
+
+
 def test_simulate_then_load_round_trip(tmp_path):
     spec = load_spec(_tiny_spec())
     root = simulate(spec, tmp_path / "scene", num_train=3, num_val=0, num_test=2, resolution=(12, 10), supersample=2)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,6 +26,7 @@ import json
 
 import numpy as np
 import yaml
+from threadpoolctl import threadpool_limits
 
 from moenerf import registry
 from moenerf.data.blender_writer import write_blender
@@ -116,6 +118,7 @@ def simulate(
     supersample: int | None = None,
     progress: bool = False,
     format: str = "blender",
+    workers: int | None = None,
 ) -> Path:
     """Render a scene's views into a dataset folder of ``format``; returns ``out_dir``.
 
@@ -126,6 +129,10 @@ def simulate(
     for testing and the views halfway between for validation) and, as each view's depth bounds,
     the nearest and farthest depth its rays see -- what LLFF's bounds hold, from the scene's
     own surfaces instead of SfM points.
+
+    ``workers``: how many views are rendered at once, in threads (None: the cores this process
+    may use).  Each view is rendered on its own, with one BLAS thread, whatever the count: the
+    bytes do not depend on it.
     """
     if format not in SIM_FORMATS:
         raise ValueError(f"format must be one of {', '.join(SIM_FORMATS)}, got {format!r}")
@@ -151,20 +158,28 @@ def simulate(
     poses = simulated_poses(rig, format)
     splits = {}
     views = [(split, pose) for split in poses for pose in poses[split]]
-    iterator = views
-    if progress:
-        from tqdm import tqdm
-
-        iterator = tqdm(views, desc=f"simulate {spec.name}", unit="view")
     images: dict[str, list[np.ndarray]] = {split: [] for split in poses}
     seen_depths: list[tuple[float, float] | None] = []  # LLFF: each view's visible depth range
-    for split, pose in iterator:
-        if format == "llff":
-            image, depths = render_view(scene, pose, rig.width, rig.height, focal, samples, with_depth_bounds=True)
-            seen_depths.append(depths)
-        else:
-            image = render_view(scene, pose, rig.width, rig.height, focal, samples)
-        images[split].append(image)
+
+    def render(view):
+        return render_view(scene, view[1], rig.width, rig.height, focal, samples, with_depth_bounds=format == "llff")
+
+    threads = _render_threads(workers, len(views))
+    # numpy's products go to BLAS, whose own threads would compete with the view threads (and,
+    # idle, spin on the other core): one BLAS thread per view, the same computation at any count
+    with threadpool_limits(1, user_api="blas"), ThreadPoolExecutor(threads) as pool:
+        rendered = pool.map(render, views) if threads > 1 else map(render, views)  # in order either way
+        if progress:
+            from tqdm import tqdm
+
+            rendered = tqdm(rendered, total=len(views), desc=f"simulate {spec.name}", unit="view")
+        for (split, _), out in zip(views, rendered):
+            if format == "llff":
+                image, depths = out
+                seen_depths.append(depths)
+            else:
+                image = out
+            images[split].append(image)
     for split in poses:
         stack = np.stack(images[split]) if images[split] else np.zeros((0, rig.height, rig.width, 4), np.float32)
         splits[split] = {"images_rgba": stack, "c2w": poses[split]}
@@ -187,6 +202,14 @@ def simulate(
         out = write_llff(out_dir, rgb, views_rgba["c2w"], focal, bounds)
     (Path(out) / "simulator.json").write_text(json.dumps(meta, indent=2) + "\n")
     return Path(out)
+
+
+def _render_threads(workers: int | None, views: int) -> int:
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    return max(1, min(workers, views))
 
 
 def simulated_poses(rig, format: str = "blender") -> dict[str, np.ndarray]:
