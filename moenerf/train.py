@@ -9,6 +9,7 @@ field's schedule changes its parameters, and refreshes an occupancy grid from
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import time
@@ -102,8 +103,25 @@ def save_training_state(path: Path, field: Field, optimizer, step: int, seconds:
         "rng": generator.get_state(),
     }
     tmp = path.with_suffix(".tmp")
-    torch.save(payload, tmp)
+    with _without_crc32():
+        torch.save(payload, tmp)
     tmp.replace(path)  # atomic: a kill mid-write leaves the previous checkpoint intact
+
+
+@contextlib.contextmanager
+def _without_crc32():
+    """torch.save without the zip records' CRC-32s, which torch.load does not check: the resumable
+    state is written several times a stage (a mixture's: 130 MB), and the checksums took about
+    half of each write (0.12-0.32 against 0.06 CPU s for 128 MB).  A torn file is still refused
+    (the zip's directory is at its end); restored afterwards, so other files keep theirs."""
+    from torch.utils.serialization import config
+
+    before = config.save.compute_crc32
+    config.save.compute_crc32 = False
+    try:
+        yield
+    finally:
+        config.save.compute_crc32 = before
 
 
 def load_training_state(path: Path, field: Field, device) -> dict[str, Any]:

@@ -165,3 +165,18 @@ def test_kill_9_during_a_400_step_fit_with_default_flags_resumes(tmp_path):
     step = int(re.search(r"resuming from step (\d+) of 400", again.stderr).group(1))
     assert 0 < step < 400
     assert json.loads((run / "results.json").read_text())["training"]["start_step"] == step
+
+
+def test_the_resumable_state_is_written_without_checksums_and_resumes(tmp_path):
+    # torch.load does not check the zip records' CRC-32s: the state skips them (the final field
+    # file keeps them, and the setting is restored after each write)
+    import zipfile
+
+    from torch.utils.serialization import config
+
+    res = train_field(dense(), SCENE, quick(steps=2), tmp_path)
+    with zipfile.ZipFile(tmp_path / CHECKPOINT_NAME) as z:
+        assert {i.CRC for i in z.infolist() if i.file_size > 0} == {0}
+    assert config.save.compute_crc32 is True
+    again = train_field(dense(), SCENE, quick(steps=4), tmp_path)
+    assert again.start_step == 2 and again.final_step == 4 and res.final_step == 2
