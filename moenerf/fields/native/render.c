@@ -3,7 +3,7 @@
  *
  * Each repeats the PyTorch path's float operations one by one, in the same order and each
  * rounded on its own (the library is built with -ffp-contract=off), so its results are the
- * PyTorch path's bits, not only close to them; tests/test_native.py compares the two.
+ * PyTorch path's bits, not only close to them; tests/test_native_render.py compares the two.
  * Single-threaded, called through ctypes, like trilinear.c.
  */
 #include <stdint.h>
