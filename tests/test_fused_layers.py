@@ -187,3 +187,109 @@ def test_mlp_pads_widths_a_unit_or_two_short_of_a_multiple_of_8_with_zero_units(
     padded = _aligned_params(params, pad_input=True)
     assert torch.equal(padded[0][:63, :39], params[0].detach()) and not padded[0][63:].any() and not padded[0][:, 39:].any()
     assert not padded[1][63:].any()
+
+
+# ---- view blocks given once per run of rows (encoding.row_groups, MLP(..., groups=)) -------------
+
+def test_row_groups_finds_the_runs_of_equal_consecutive_rows():
+    from moenerf.fields.encoding import row_groups
+
+    d = torch.tensor([[0.0, 0, 1], [0, 0, 1], [0, 1, 0], [0, 1, 0], [0, 1, 0], [0, 0, 1], [0, 0, 1]])
+    g = row_groups(d)
+    assert g.index.tolist() == [0, 0, 1, 1, 1, 2, 2]  # a direction seen again later is a new run
+    assert g.first.tolist() == [0, 2, 5]
+    assert torch.equal(d.index_select(0, g.first).index_select(0, g.index), d)
+    # more runs than half the rows: grouping would not pay
+    assert row_groups(torch.randn(10, 3)) is None
+    assert row_groups(torch.ones(1, 3)) is None
+    # NaN never equals itself: each NaN row is a run of its own, the rest still grouped
+    nan = torch.tensor([[1.0, 0, 0]] * 4 + [[float("nan"), 0, 0]] * 2 + [[0, 1.0, 0]] * 4)
+    assert row_groups(nan).index.tolist() == [0, 0, 0, 0, 1, 2, 3, 3, 3, 3]
+
+
+def _ray_batch(dtype, rays: int = 40, rows: int = 350, seed: int = 0):
+    """Directions of ``rays`` rays, each repeated over a run of rows as the renderer packs them."""
+    gen = torch.Generator().manual_seed(seed)
+    counts = torch.randint(1, 20, (rays,), generator=gen)
+    counts = counts * rows // counts.sum() + 1
+    ray_of_row = torch.repeat_interleave(torch.arange(rays), counts)
+    dirs = torch.nn.functional.normalize(torch.randn(rays, 3, generator=gen, dtype=dtype), dim=1)
+    return dirs.index_select(0, ray_of_row)
+
+
+@pytest.mark.parametrize("block_rows", [8192, 64])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("widths,freqs", [([39, 63, 63, 3], 4), ([39, 64, 64, 3], 4), ([35, 8, 8, 3], 4), ([23, 16, 3], 2)])
+def test_mlp_with_view_blocks_per_run_matches_the_plain_stack(monkeypatch, block_rows, dtype, widths, freqs):
+    # the first layer's product with the view encoding once per run of rows, added to each row's
+    # own: the same sums in another order (float64 1e-10, float32 1e-5), forward, every gradient
+    # (the input, the weights including the view columns, the biases) and the no-grad forward;
+    # blocks of 64 rows: 5 blocks and a ragged sixth (the per-run term's gradient summed over blocks)
+    import moenerf.fields.encoding as encoding
+    from moenerf.fields.encoding import row_groups
+
+    monkeypatch.setattr(encoding, "_MLP_ROWS", block_rows)
+    torch.manual_seed(7)
+    m = MLP(widths).to(dtype)
+    tol = F64 if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)
+    d = _ray_batch(dtype)
+    runs = row_groups(d)
+    assert runs is not None and runs.first.shape[0] == 40
+    view_rows = positional_encoding(d, freqs)
+    view_runs = positional_encoding(d.index_select(0, runs.first), freqs)
+    x = torch.randn(d.shape[0], widths[0] - view_rows.shape[1], dtype=dtype, requires_grad=True)
+    out = m(x, view_runs, groups=runs)
+    ref = plain_mlp(m, torch.cat([x, view_rows], dim=1))
+    torch.testing.assert_close(out, ref, **tol)
+    g = torch.randn_like(out)
+    params = [x, *m.parameters()]
+    for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, **tol)
+    with torch.no_grad():
+        torch.testing.assert_close(m(x, view_runs, groups=runs), ref, **tol)
+    # the parameters frozen: the input's gradient alone
+    m.requires_grad_(False)
+    (gx,) = torch.autograd.grad(m(x, view_runs, groups=runs), x, g)
+    (gx_ref,) = torch.autograd.grad(plain_mlp(m, torch.cat([x, view_rows], 1)), x, g)
+    torch.testing.assert_close(gx, gx_ref, **tol)
+
+
+def test_mlp_groups_need_one_block_row_per_run():
+    from moenerf.fields.encoding import row_groups
+
+    d = _ray_batch(torch.float32)
+    runs = row_groups(d)
+    m = MLP([12 + 3, 8, 3])
+    with pytest.raises(ValueError, match="one row per group"):
+        m(torch.randn(d.shape[0], 12), d, groups=runs)  # per-row blocks given with runs
+
+
+def test_dense_field_colour_per_run_matches_per_row(monkeypatch):
+    # the dense expert's colour with the view encoding once per ray (the renderer's packed
+    # samples) against the same field with grouping off: outputs and every gradient agree
+    import moenerf.fields.encoding as encoding
+    from moenerf.fields.dense_grid import DenseGridField
+
+    torch.manual_seed(8)
+    field = DenseGridField([[-1.0] * 3, [1.0] * 3], num_voxels=12**3, mlp_hidden=31, upsample_steps=[])
+    with torch.no_grad():
+        field.feature_grid.grid.normal_()
+        field.density_grid.grid.normal_()
+    d = _ray_batch(torch.float32, rays=30, rows=400, seed=1)
+    x = torch.rand(d.shape[0], 3) * 1.8 - 0.9
+    assert encoding.row_groups(d) is not None
+
+    def run():
+        field.zero_grad(set_to_none=True)
+        rgb, sigma = field(x, d)
+        (rgb.square().sum() + sigma.sum()).backward()
+        return rgb.detach(), sigma.detach(), [p.grad.clone() for p in field.parameters()]
+
+    grouped = run()
+    monkeypatch.setattr(encoding, "row_groups", lambda *a, **k: None)
+    per_row = run()
+    torch.testing.assert_close(grouped[0], per_row[0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(grouped[1], per_row[1])  # density does not read the view
+    for a, b in zip(grouped[2], per_row[2]):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)

@@ -41,7 +41,7 @@ from torch import Tensor
 from moenerf import cost
 from moenerf.fields import register
 from moenerf.fields.base import Field
-from moenerf.fields.encoding import MLP, DenseGrid, lookup_grids, positional_encoding, positional_encoding_dim
+from moenerf.fields.encoding import MLP, DenseGrid, lookup_grids, positional_encoding_dim, view_encoding
 
 
 DECODER_SCALINGS = ("fixed", "resolution")
@@ -150,7 +150,8 @@ class DenseGridField(Field):
         xn = self.normalize(x)
         raw, feat = lookup_grids(xn, self.density_grid, self.feature_grid)  # one pass for both where it can
         sigma = self._activate(raw[:, 0])
-        rgb = torch.sigmoid(self.rgbnet(feat, positional_encoding(d.to(feat.dtype), self.view_freqs)))
+        view, runs = view_encoding(d, self.view_freqs, feat.dtype)  # once per ray where d comes per ray
+        rgb = torch.sigmoid(self.rgbnet(feat, view, groups=runs))
         return rgb, sigma
 
     # ---- accounting ------------------------------------------------------------------------------

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -253,6 +255,41 @@ def lookup_grids(xn: Tensor, *grids: DenseGrid) -> tuple[Tensor, ...]:
     return tuple(g(xn) for g in grids)
 
 
+class RowGroups(NamedTuple):
+    """Runs of consecutive equal rows of a batch: ``index`` [P] (int64) the run of each row,
+    ``first`` [G] the first row of each run (:func:`row_groups`)."""
+
+    index: Tensor
+    first: Tensor
+
+
+def row_groups(d: Tensor, max_share: float = 0.5) -> RowGroups | None:
+    """The runs of equal consecutive rows of ``d`` [P, D], or None where there are more than
+    ``max_share * P`` of them (grouping would not pay).  The renderer packs a ray's samples
+    together and gives each the ray's direction, so a batch's view directions come in runs of a
+    ray's samples: what depends on the direction alone is computed once per run.  Rows are
+    compared exactly (a NaN row is a run of its own)."""
+    p = d.shape[0]
+    if p < 2 or d.dim() != 2:
+        return None
+    new = torch.ones(p, dtype=torch.bool, device=d.device)
+    torch.any(torch.ne(d[1:], d[:-1]), dim=1, out=new[1:])
+    first = new.nonzero().squeeze(1)
+    if first.shape[0] > max_share * p:
+        return None
+    return RowGroups(new.cumsum(0).sub_(1), first)
+
+
+def view_encoding(d: Tensor, num_freqs: int, dtype: torch.dtype) -> tuple[Tensor, RowGroups | None]:
+    """The positional encoding of view directions ``d`` [P, 3] as a colour MLP's extra block:
+    once per run of equal directions, with the runs (``mlp(x, block, groups=runs)``), where
+    the directions come in runs (:func:`row_groups`), else once per row (and None)."""
+    groups = row_groups(d)
+    if groups is None:
+        return positional_encoding(d.to(dtype), num_freqs), None
+    return positional_encoding(d.index_select(0, groups.first).to(dtype), num_freqs), groups
+
+
 class MLP(nn.Sequential):
     """Linear-ReLU stack; ``widths`` = [in, hidden..., out]; no activation after the last layer.
 
@@ -277,18 +314,43 @@ class MLP(nn.Sequential):
         super().__init__(*layers)
         self.widths = list(widths)
 
-    def forward(self, x: Tensor, *extra: Tensor) -> Tensor:
+    def forward(self, x: Tensor, *extra: Tensor, groups: RowGroups | None = None) -> Tensor:
         linears = [m for m in self if isinstance(m, nn.Linear)]
+        if groups is not None and extra:  # the extra blocks hold one row per group
+            if any(e.shape[0] != groups.first.shape[0] for e in extra):
+                raise ValueError("MLP: with groups, each extra block has one row per group")
+            if len(linears) != len(self.widths) - 1:
+                extra = tuple(e.index_select(0, groups.index) for e in extra)
+                groups = None
+        elif groups is not None:
+            groups = None  # nothing is given per group
         if len(linears) != len(self.widths) - 1:  # edited by hand: run it as a plain stack
             return super().forward(torch.cat([x, *extra], dim=-1) if extra else x)
         if any(e.requires_grad for e in extra):
             raise ValueError("MLP: the extra input blocks get no gradient; concatenate them to x")
         params = [t for m in linears for t in (m.weight, m.bias)]
-        if torch.is_grad_enabled() and (x.requires_grad or any(t.requires_grad for t in params)):
-            return _MLPFunction.apply(x, len(extra), *extra, *_aligned_params(params, bool(extra)))
+        grad = torch.is_grad_enabled() and (x.requires_grad or any(t.requires_grad for t in params))
+        if groups is not None:
+            return self._grouped(x, extra, groups, params, grad)
+        if grad:
+            return _MLPFunction.apply(x, len(extra), None, None, *extra, *_aligned_params(params, bool(extra)))
         with torch.no_grad():
             params = _aligned_params(params, bool(extra))
             return _mlp_forward(x, extra, params[0::2], params[1::2], keep=False)[0]
+
+    def _grouped(self, x: Tensor, extra, groups: RowGroups, params: list[Tensor], grad: bool) -> Tensor:
+        """The first layer's product with the per-group blocks once per group ([G, hidden], under
+        autograd for the weights), added to each row's own product inside the stack's pass."""
+        params = _aligned_params(params, False)
+        w0, col = params[0], x.shape[1]
+        blocks = torch.cat(list(extra), dim=1) if len(extra) > 1 else extra[0]
+        if not grad:
+            with torch.no_grad():
+                term = blocks.mm(w0[:, col:].t())
+                return _mlp_forward(x, (), [w0[:, :col], *params[2::2]], params[1::2], keep=False,
+                                    add0=(term, groups.index))[0]
+        term = blocks.mm(w0[:, col:].t())
+        return _MLPFunction.apply(x, 0, groups.index, term, w0[:, :col], *params[1:])
 
 
 def _aligned_params(params: list[Tensor], pad_input: bool) -> list[Tensor]:
@@ -335,16 +397,20 @@ def _align_pad(width: int) -> int:
 _MLP_ROWS = 8192
 
 
-def _mlp_forward(x: Tensor, extra, weights, biases, keep: bool = True) -> tuple[Tensor, list[Tensor]]:
+def _mlp_forward(x: Tensor, extra, weights, biases, keep: bool = True, add0=None) -> tuple[Tensor, list[Tensor]]:
     """The stack's output and its hidden activations (``keep``; else none are kept); the first
-    layer reads [x, *extra] blockwise.  Row blocks of ``_MLP_ROWS`` for large batches."""
+    layer reads [x, *extra] blockwise, and with ``add0`` = (term [G, hidden], index [P]) adds
+    row r's term[index[r]] to its first-layer product.  Row blocks of ``_MLP_ROWS`` for large
+    batches."""
     if len(weights) > 1 and x.shape[0] > 2 * _MLP_ROWS:
-        return _mlp_forward_rows(x, extra, weights, biases, keep)
+        return _mlp_forward_rows(x, extra, weights, biases, keep, add0)
     w0, col = weights[0], x.shape[1]
     h = torch.addmm(biases[0], x, w0[:, :col].t())
     for e in extra:
         torch.addmm(h, e, w0[:, col : col + e.shape[1]].t(), out=h)  # (addmm_ escapes FlopCounterMode)
         col += e.shape[1]
+    if add0 is not None:
+        h.add_(add0[0].index_select(0, add0[1]))
     acts = []
     for w, b in zip(weights[1:], biases[1:]):
         acts.append(h.relu_())
@@ -352,7 +418,7 @@ def _mlp_forward(x: Tensor, extra, weights, biases, keep: bool = True) -> tuple[
     return h, acts
 
 
-def _mlp_forward_rows(x: Tensor, extra, weights, biases, keep: bool) -> tuple[Tensor, list[Tensor]]:
+def _mlp_forward_rows(x: Tensor, extra, weights, biases, keep: bool, add0=None) -> tuple[Tensor, list[Tensor]]:
     """:func:`_mlp_forward` one block of rows at a time (the same products and sums per row)."""
     p_count, n = x.shape[0], len(weights)
     if keep:
@@ -362,11 +428,14 @@ def _mlp_forward_rows(x: Tensor, extra, weights, biases, keep: bool) -> tuple[Te
     out = x.new_empty(p_count, weights[-1].shape[0])
     # zeros: columns past the input (a padded first layer, :func:`_aligned_params`) must read 0
     xin = x.new_zeros(_MLP_ROWS, weights[0].shape[1]) if extra else None
+    gathered = x.new_empty(_MLP_ROWS, weights[0].shape[0]) if add0 is not None else None
     for s in range(0, p_count, _MLP_ROWS):
         e = min(p_count, s + _MLP_ROWS)
         rows = slice(s, e) if keep else slice(0, e - s)
         h = acts[0][rows]
         torch.addmm(biases[0], _block_input(xin, x, extra, s, e), weights[0].t(), out=h)
+        if add0 is not None:  # the block's rows of the per-group term, gathered into cache-sized scratch
+            h.add_(torch.index_select(add0[0], 0, add0[1][s:e], out=gathered[: e - s]))
         for i in range(1, n):
             h.relu_()
             nxt = out[s:e] if i == n - 1 else acts[i][rows]
@@ -410,10 +479,12 @@ class _GradSum:
         return self.acc.t().contiguous() if self.transposed else self.acc
 
 
-def _mlp_backward_rows(g: Tensor, x: Tensor, extra, acts: list[Tensor], weights, needs, need_x: bool):
+def _mlp_backward_rows(g: Tensor, x: Tensor, extra, acts: list[Tensor], weights, needs, need_x: bool, group=None):
     """:meth:`_MLPFunction.backward` one block of rows at a time: per block the same products
-    as the whole-batch pass; the weight and bias gradients are summed over the blocks."""
+    as the whole-batch pass; the weight and bias gradients are summed over the blocks, and with
+    ``group`` = (index [P], G) the per-group term's gradient too."""
     n, p_count = len(weights), g.shape[0]
+    grad_term = g.new_zeros(group[1], weights[0].shape[0]) if group is not None else None
     wsum = [_GradSum() for _ in range(n)]
     xin = g.new_zeros(_MLP_ROWS, weights[0].shape[1]) if extra and needs[0] else None
     bsum: list[Tensor | None] = [None] * n
@@ -443,6 +514,8 @@ def _mlp_backward_rows(g: Tensor, x: Tensor, extra, acts: list[Tensor], weights,
             wsum[0].add(gb, _block_input(xin, x, extra, s, e))
         if needs[1]:
             bsum[0] = gb.sum(0) if bsum[0] is None else bsum[0].add_(gb.sum(0))
+        if grad_term is not None:
+            grad_term.index_add_(0, group[0][s:e], gb)
         if need_x and col % _GEMM_WIDTH == 0:
             torch.mm(gb, w0[:, :col], out=grad_x[s:e])
         elif need_x:
@@ -453,7 +526,7 @@ def _mlp_backward_rows(g: Tensor, x: Tensor, extra, acts: list[Tensor], weights,
         grads[2 * i + 1] = bsum[i]
     grads[0] = wsum[0].result() if needs[0] else None
     grads[1] = bsum[0]
-    return grad_x, grads
+    return grad_x, grads, grad_term
 
 
 class _MLPFunction(torch.autograd.Function):
@@ -467,12 +540,14 @@ class _MLPFunction(torch.autograd.Function):
     graph fails loudly (autograd's version check) rather than reading them."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, num_extra: int, *rest: Tensor) -> Tensor:
+    def forward(ctx, x: Tensor, num_extra: int, index: Tensor | None, term: Tensor | None, *rest: Tensor) -> Tensor:
         extra, params = rest[:num_extra], rest[num_extra:]
         weights, biases = params[0::2], params[1::2]
-        h, acts = _mlp_forward(x, extra, weights, biases)
+        add0 = (term, index) if term is not None else None
+        h, acts = _mlp_forward(x, extra, weights, biases, add0=add0)
         ctx.num_extra, ctx.num_layers = num_extra, len(weights)
-        ctx.save_for_backward(x, *extra, *acts, *weights)
+        ctx.num_groups = term.shape[0] if term is not None else None
+        ctx.save_for_backward(x, *extra, *acts, *weights, *([index] if term is not None else []))
         return h
 
     @staticmethod
@@ -480,12 +555,14 @@ class _MLPFunction(torch.autograd.Function):
     def backward(ctx, g: Tensor):
         n, ne = ctx.num_layers, ctx.num_extra
         saved = ctx.saved_tensors
-        x, extra, acts, weights = saved[0], saved[1 : 1 + ne], list(saved[1 + ne : ne + n]), saved[ne + n :]
-        needs = ctx.needs_input_grad[2 + ne :]
+        x, extra, acts, weights = saved[0], saved[1 : 1 + ne], list(saved[1 + ne : ne + n]), saved[ne + n : ne + 2 * n]
+        # the per-group term's gradient: each group's rows' first-layer gradients, summed
+        group = (saved[-1], ctx.num_groups) if ctx.num_groups is not None and ctx.needs_input_grad[3] else None
+        needs = ctx.needs_input_grad[4 + ne :]
         g = g.contiguous()
         if n > 1 and g.shape[0] > 2 * _MLP_ROWS:
-            grad_x, grads = _mlp_backward_rows(g, x, extra, acts, weights, needs, ctx.needs_input_grad[0])
-            return (grad_x, None, *([None] * ne), *grads)
+            grad_x, grads, grad_term = _mlp_backward_rows(g, x, extra, acts, weights, needs, ctx.needs_input_grad[0], group)
+            return (grad_x, None, None, grad_term, *([None] * ne), *grads)
         grads: list[Tensor | None] = [None] * (2 * n)
         for i in reversed(range(1, n)):
             a, w = acts[i - 1], weights[i]
@@ -505,8 +582,11 @@ class _MLPFunction(torch.autograd.Function):
             grads[0] = torch.cat(blocks, dim=1) if len(blocks) > 1 else blocks[0]
         if needs[1]:
             grads[1] = g.sum(0)
+        grad_term = None
+        if group is not None:
+            grad_term = g.new_zeros(group[1], g.shape[1]).index_add_(0, group[0], g)
         grad_x = _padded_mm(g, w0, col) if ctx.needs_input_grad[0] else None
-        return (grad_x, None, *([None] * ne), *grads)
+        return (grad_x, None, None, grad_term, *([None] * ne), *grads)
 
 
 # The CPU BLAS (MKL's sgemm, measured on x86-64 with AVX2) runs a [P, K] x [K, N] product with
