@@ -72,6 +72,22 @@ def test_the_training_step_bench_compares_the_native_lookups_with_the_torch_path
     assert "run together" in out.stdout
 
 
+def test_the_view_runs_bench_prints_both_ways_their_ratio_and_that_they_agree():
+    # one process importing torch, a toy batch: ~3 s
+    out = subprocess.run([sys.executable, "bench/bench_view_runs.py", "--rays", "16", "--samples", "12", "--repeats", "2"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = {line.split()[0] + " " + line.split()[1]: float(line.split()[-1]) for line in out.stdout.splitlines()
+            if line.startswith(("per sample", "per ray ")) and len(line.split()) == 3}
+    assert set(rows) == {"per sample", "per ray"} and all(v > 0 for v in rows.values())
+    tail = out.stdout.split("per ray / per sample: ")[-1]
+    assert 0.05 < float(tail.split("x the CPU")[0]) < 20
+    assert float(tail.split("difference| ")[1].split(";")[0]) < 1e-4  # the same outputs to float32 rounding
+    bad = subprocess.run([sys.executable, "bench/bench_view_runs.py", "--samples", "5"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert bad.returncode != 0 and "--samples must be" in bad.stderr and "Traceback" not in bad.stderr
+
+
 def test_the_training_step_bench_refuses_native_with_a_baseline():
     out = subprocess.run([sys.executable, "bench/bench_train_step.py", "--native", "--baseline", "HEAD"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)

@@ -56,13 +56,19 @@ def _check_against_plain(m, rows, widths, extra, dtype):
     x = torch.randn(rows, widths[0] - sum(extra), dtype=dtype, requires_grad=True)
     blocks = [torch.randn(rows, e, dtype=dtype) for e in extra]
     out, ref = m(x, *blocks), plain_mlp(m, torch.cat([x, *blocks], dim=1))
+    g = _assert_same_outputs_and_gradients(out, ref, [x, *m.parameters()], tol)
+    return x, blocks, ref, g, tol
+
+
+def _assert_same_outputs_and_gradients(out, ref, params, tol) -> torch.Tensor:
+    """``out`` and ``ref`` agree, and so do their gradients in each of ``params`` for one random
+    output gradient (returned)."""
     torch.testing.assert_close(out, ref, **tol)
     g = torch.randn_like(out)
-    params = [x, *m.parameters()]
     for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)):
         assert a.shape == b.shape
         torch.testing.assert_close(a, b, **tol)
-    return x, blocks, ref, g, tol
+    return g
 
 
 def test_mlp_thin_output_layer_weight_gradient_in_row_blocks():
@@ -219,7 +225,8 @@ def _ray_batch(dtype, rays: int = 40, rows: int = 350, seed: int = 0):
 
 @pytest.mark.parametrize("block_rows", [8192, 64])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("widths,freqs", [([39, 63, 63, 3], 4), ([39, 64, 64, 3], 4), ([35, 8, 8, 3], 4), ([23, 16, 3], 2)])
+@pytest.mark.parametrize("widths,freqs", [([39, 63, 63, 3], 4), ([39, 64, 64, 3], 4), ([35, 8, 8, 3], 4), ([23, 16, 3], 2),
+                                          ([17, 3], 2)])
 def test_mlp_with_view_blocks_per_run_matches_the_plain_stack(monkeypatch, block_rows, dtype, widths, freqs):
     # the first layer's product with the view encoding once per run of rows, added to each row's
     # own: the same sums in another order (float64 1e-10, float32 1e-5), forward, every gradient
@@ -238,14 +245,8 @@ def test_mlp_with_view_blocks_per_run_matches_the_plain_stack(monkeypatch, block
     view_rows = positional_encoding(d, freqs)
     view_runs = positional_encoding(d.index_select(0, runs.first), freqs)
     x = torch.randn(d.shape[0], widths[0] - view_rows.shape[1], dtype=dtype, requires_grad=True)
-    out = m(x, view_runs, groups=runs)
     ref = plain_mlp(m, torch.cat([x, view_rows], dim=1))
-    torch.testing.assert_close(out, ref, **tol)
-    g = torch.randn_like(out)
-    params = [x, *m.parameters()]
-    for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g)):
-        assert a.shape == b.shape
-        torch.testing.assert_close(a, b, **tol)
+    g = _assert_same_outputs_and_gradients(m(x, view_runs, groups=runs), ref, [x, *m.parameters()], tol)
     with torch.no_grad():
         torch.testing.assert_close(m(x, view_runs, groups=runs), ref, **tol)
     # the parameters frozen: the input's gradient alone
@@ -263,6 +264,8 @@ def test_mlp_groups_need_one_block_row_per_run():
     m = MLP([12 + 3, 8, 3])
     with pytest.raises(ValueError, match="one row per group"):
         m(torch.randn(d.shape[0], 12), d, groups=runs)  # per-row blocks given with runs
+    with pytest.raises(ValueError, match="groups index"):
+        m(torch.randn(d.shape[0] - 1, 12), d.index_select(0, runs.first), groups=runs)  # rows that are not the runs'
 
 
 def test_dense_field_colour_per_run_matches_per_row(monkeypatch):

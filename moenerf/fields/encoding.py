@@ -319,6 +319,8 @@ class MLP(nn.Sequential):
         if groups is not None and extra:  # the extra blocks hold one row per group
             if any(e.shape[0] != groups.first.shape[0] for e in extra):
                 raise ValueError("MLP: with groups, each extra block has one row per group")
+            if groups.index.shape[0] != x.shape[0]:
+                raise ValueError(f"MLP: groups index {groups.index.shape[0]} rows, the input {x.shape[0]}")
             if len(linears) != len(self.widths) - 1:
                 extra = tuple(e.index_select(0, groups.index) for e in extra)
                 groups = None
