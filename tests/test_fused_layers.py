@@ -204,7 +204,7 @@ def test_row_groups_finds_the_runs_of_equal_consecutive_rows():
     g = row_groups(d)
     assert g.index.tolist() == [0, 0, 1, 1, 1, 2, 2]  # a direction seen again later is a new run
     assert g.first.tolist() == [0, 2, 5]
-    assert torch.equal(d.index_select(0, g.first).index_select(0, g.index), d)
+    assert torch.equal(d.index_select(0, g.first).index_select(0, g.index), d)  # copies of rows: the same bits
     # more runs than half the rows: grouping would not pay
     assert row_groups(torch.randn(10, 3)) is None
     assert row_groups(torch.ones(1, 3)) is None
@@ -296,3 +296,16 @@ def test_dense_field_colour_per_run_matches_per_row(monkeypatch):
     torch.testing.assert_close(grouped[1], per_row[1])  # density does not read the view
     for a, b in zip(grouped[2], per_row[2]):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_a_hand_edited_mlp_given_groups_runs_the_plain_stack_on_the_rows():
+    # a layer appended by hand: the per-run blocks are spread back over their rows and the stack
+    # runs module by module, the same computation as with per-row blocks (the same bits)
+    from moenerf.fields.encoding import row_groups
+
+    m = MLP([15, 8, 3])
+    m.append(nn.Sigmoid())
+    d = _ray_batch(torch.float32, rays=10, rows=60)
+    runs = row_groups(d)
+    x = torch.randn(d.shape[0], 12)
+    assert torch.equal(m(x, d.index_select(0, runs.first), groups=runs), m(x, d))

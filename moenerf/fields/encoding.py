@@ -295,7 +295,9 @@ class MLP(nn.Sequential):
 
     ``mlp(x, *extra)`` reads the input as the columns of x followed by those of each ``extra``
     block, without concatenating them (the first layer is one matmul per block); the extra
-    blocks get no gradient (a view encoding).  Under autograd the stack runs as one function
+    blocks get no gradient (a view encoding).  ``mlp(x, *extra, groups=runs)`` takes the extra
+    blocks once per run of rows (:func:`row_groups`, :func:`view_encoding`): their first-layer
+    product is computed once per run and added to each row's own.  Under autograd the stack runs as one function
     (:class:`_MLPFunction`) whose backward pass masks the ReLU gradients in place and writes
     each layer's input gradient over an activation it no longer needs: on the CPU a fresh large
     tensor costs about as much in page faults as the matmul that fills it.  Batches of more than
@@ -321,12 +323,11 @@ class MLP(nn.Sequential):
                 raise ValueError("MLP: with groups, each extra block has one row per group")
             if groups.index.shape[0] != x.shape[0]:
                 raise ValueError(f"MLP: groups index {groups.index.shape[0]} rows, the input {x.shape[0]}")
-            if len(linears) != len(self.widths) - 1:
-                extra = tuple(e.index_select(0, groups.index) for e in extra)
-                groups = None
-        elif groups is not None:
+        else:
             groups = None  # nothing is given per group
         if len(linears) != len(self.widths) - 1:  # edited by hand: run it as a plain stack
+            if groups is not None:
+                extra = tuple(e.index_select(0, groups.index) for e in extra)
             return super().forward(torch.cat([x, *extra], dim=-1) if extra else x)
         if any(e.requires_grad for e in extra):
             raise ValueError("MLP: the extra input blocks get no gradient; concatenate them to x")
@@ -346,13 +347,12 @@ class MLP(nn.Sequential):
         params = _aligned_params(params, False)
         w0, col = params[0], x.shape[1]
         blocks = torch.cat(list(extra), dim=1) if len(extra) > 1 else extra[0]
-        if not grad:
-            with torch.no_grad():
-                term = blocks.mm(w0[:, col:].t())
-                return _mlp_forward(x, (), [w0[:, :col], *params[2::2]], params[1::2], keep=False,
-                                    add0=(term, groups.index))[0]
-        term = blocks.mm(w0[:, col:].t())
-        return _MLPFunction.apply(x, 0, groups.index, term, w0[:, :col], *params[1:])
+        term = blocks.mm(w0[:, col:].t())  # no graph unless ``grad``: nothing then needs one
+        if grad:
+            return _MLPFunction.apply(x, 0, groups.index, term, w0[:, :col], *params[1:])
+        with torch.no_grad():
+            return _mlp_forward(x, (), [w0[:, :col], *params[2::2]], params[1::2], keep=False,
+                                add0=(term, groups.index))[0]
 
 
 def _aligned_params(params: list[Tensor], pad_input: bool) -> list[Tensor]:
