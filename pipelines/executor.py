@@ -180,22 +180,26 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
     pending = list(plan.stages)
     order = {s.name: i for i, s in enumerate(plan.stages)}
     running: dict[Any, tuple[Any, float]] = {}
+    def submit_ready() -> None:
+        ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),
+                       key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind in _REVERSED else order[s.name]))
+        for spec in ready[: jobs - len(running)]:
+            pending.remove(spec)
+            d = spec.to_dict()
+            d["runtime"] = {**d.get("runtime", {}), "threads": per_stage}
+            fut = pool.submit(_stage_in_worker, d, {n: outputs[n] for n in spec.deps}, str(workdir), tracking, cache,
+                              order[spec.name] + 1, len(plan.stages))
+            running[fut] = (spec, time.perf_counter())
+
     try:
         while pending or running:
-            ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),
-                           key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind in _REVERSED else order[s.name]))
-            for spec in ready[: jobs - len(running)]:
-                pending.remove(spec)
-                d = spec.to_dict()
-                d["runtime"] = {**d.get("runtime", {}), "threads": per_stage}
-                fut = pool.submit(_stage_in_worker, d, {n: outputs[n] for n in spec.deps}, str(workdir), tracking, cache,
-                                  order[spec.name] + 1, len(plan.stages))
-                running[fut] = (spec, time.perf_counter())
+            submit_ready()
             if not running:
                 raise RuntimeError(f"stages {[s.name for s in pending]} wait for inputs that no stage produces")
             done, _ = cf.wait(running, timeout=POLL_S if board is not None else None, return_when=cf.FIRST_COMPLETED)
             if board is not None:
                 board.drain(queue)
+            finished = []
             for fut in done:
                 spec, t0 = running.pop(fut)
                 try:
@@ -203,12 +207,18 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
                 except _WorkerStageError as exc:
                     raise StageFailed(exc.stage, RuntimeError(exc.text)) from None
                 outputs[spec.name] = out
+                finished.append((spec.name, out, time.perf_counter() - t0))
+            # the freed workers get their next stages before the parent's bookkeeping (on_done tags
+            # the pipeline's MLflow run: about a quarter of a second a stage, which they waited)
+            if pending:
+                submit_ready()
+            for name, out, seconds in finished:
                 if board is not None:
-                    board.finish(queue, spec.name)  # its start shown; later events of it dropped
+                    board.finish(queue, name)  # its start shown; later events of it dropped
                     with board.above():
-                        on_done(spec.name, out, time.perf_counter() - t0)
+                        on_done(name, out, seconds)
                 else:
-                    on_done(spec.name, out, time.perf_counter() - t0)
+                    on_done(name, out, seconds)
     except BaseException:
         for fut in running:
             fut.cancel()

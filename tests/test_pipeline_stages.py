@@ -319,3 +319,44 @@ def _experiment_id(tracking) -> str:
     from pipelines.tracking import Tracker
 
     return Tracker(tracking).experiment_id
+
+
+class _InstantPool:
+    """A stand-in for the worker pool: each submitted stage finishes at once (no process), and
+    every submit and every on_done lands in one event list, in the order they happen."""
+
+    def __init__(self, events: list) -> None:
+        self.events = events
+
+    def submit(self, fn, spec, inputs, *args):
+        import concurrent.futures as cf
+
+        self.events.append(("submit", spec["name"]))
+        fut = cf.Future()
+        fut.set_result({"key": spec["key"], "kind": spec["kind"]})
+        return fut
+
+
+def test_a_freed_worker_gets_its_next_stage_before_the_parent_records_the_finished_one(base_cfg, tmp_path):
+    # on_done tags the pipeline's MLflow run (a quarter of a second a stage on SQLite): the next
+    # stage must not wait for it
+    from types import SimpleNamespace
+
+    from pipelines.executor import _run_parallel
+
+    plan = build_plan(_cfg(base_cfg, tmp_path))
+    events: list = []
+    workers = SimpleNamespace(jobs=1, pool=_InstantPool(events), queue=None)
+    outputs: dict = {}
+    _run_parallel(plan, outputs, tmp_path, None, True, workers, 1,
+                  lambda name, out, secs: events.append(("done", name)))
+    names = [s.name for s in plan.stages]
+    assert set(outputs) == set(names)
+    assert sorted(n for e, n in events if e == "submit") == sorted(names)
+    assert sorted(n for e, n in events if e == "done") == sorted(names)
+    # one worker: every stage but the last is followed by the next stage's submit, then its own done
+    for i, (event, name) in enumerate(events[:-1]):
+        if event == "done":
+            assert events[i - 1][0] == "submit" and events[i - 1][1] != name, events[i - 2 : i + 1]
+    first_done = next(i for i, e in enumerate(events) if e[0] == "done")
+    assert events[:first_done] == [("submit", events[0][1]), ("submit", events[1][1])]
