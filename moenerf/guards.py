@@ -8,6 +8,7 @@ from collections.abc import Iterable, Mapping
 
 import torch
 from torch import Tensor, nn
+from torch.multiprocessing.reductions import StorageWeakRef
 
 
 class NonFiniteError(ValueError):
@@ -43,13 +44,57 @@ def check_finite_field(field: nn.Module, what: str) -> None:
         raise NonFiniteError(f"{what}: the field holds non-finite values in {_describe(bad)}")
 
 
+# ---- gradients known finite without reading them ---------------------------------------------
+# A kernel that makes a gradient can often prove it finite from much less than the gradient: a
+# grid's gradient from a trilinear backward (moenerf/fields/native) is, cell by cell, a float
+# sum of upstream values times weights in [0, 1], so every cell is finite when the upstream
+# values' absolute sum is finite and far enough below the float32 maximum (below, with the
+# rounding bound).  The guard's per-step norm then skips that tensor -- for a dense expert, a
+# pass over its whole grids (millions of values) replaced by one over the points' values.
+
+# FLT_MAX / 4: n additions (rounded to nearest) of products (each rounded once) give at most
+# (1 + 2^-24)^(n + 1) times the exact sum of the products' magnitudes, under e < 4 for n < 2^24
+# additions a cell, with room to spare for the float64 rounding of the absolute sum itself
+_CERTIFIED_LIMIT = torch.finfo(torch.float32).max / 4
+_MAX_CERTIFIED_TERMS = 2**24
+# by storage (its StorageImpl address): a weak reference to the storage, which keeps that address
+# from being reused while the entry lives, and the certified tensor's extent and version
+_certified: dict[int, tuple[StorageWeakRef, int, int, int]] = {}
+
+
+def certify_finite(grad: Tensor, abs_sum: float, terms: int) -> bool:
+    """Record that ``grad`` (float32, every element a float sum of at most ``terms`` products of
+    an upstream value with a weight in [0, 1], starting from zero) is finite, when the upstream
+    values' absolute sum ``abs_sum`` (exact or rounded up, e.g. in float64) proves it.  Returns
+    whether it did.  The record holds while ``grad``, or a view of all of it, is unchanged (views
+    share its version counter)."""
+    for key in [k for k, entry in _certified.items() if entry[0].expired()]:
+        del _certified[key]
+    storage = grad.untyped_storage()
+    if grad.dtype != torch.float32 or not abs_sum < _CERTIFIED_LIMIT or terms >= _MAX_CERTIFIED_TERMS:
+        _certified.pop(storage._cdata, None)
+        return False  # NaN or inf sums fail the comparison too
+    _certified[storage._cdata] = (StorageWeakRef(storage), grad.storage_offset(), grad.numel(), grad._version)
+    return True
+
+
+def certified_finite(grad: Tensor) -> bool:
+    """Whether ``grad`` is, or is a view of all of, a tensor :func:`certify_finite` recorded, with
+    nothing written to it since."""
+    entry = _certified.get(grad.untyped_storage()._cdata)
+    return (entry is not None and not entry[0].expired() and entry[1:] == (grad.storage_offset(), grad.numel(), grad._version)
+            and grad.dtype == torch.float32)
+
+
 def nonfinite_gradients(module: nn.Module) -> list[tuple[str, int, int]]:
     """Like :func:`nonfinite_tensors` for the parameters' gradients.  One fused norm per step on
-    the happy path (a NaN or inf anywhere makes the norm non-finite); names only when it fails."""
+    the happy path (a NaN or inf anywhere makes the norm non-finite), over the gradients not
+    already known finite (:func:`certify_finite`); names only when it fails."""
     named = [(n, p.grad) for n, p in module.named_parameters() if p.grad is not None]
-    if not named:
+    unproven = [g for _, g in named if not certified_finite(g)]
+    if not unproven:
         return []
-    norms = torch._foreach_norm([g for _, g in named])
+    norms = torch._foreach_norm(unproven)
     if bool(torch.isfinite(torch.stack(norms)).all()):
         return []
     # the norm can also overflow on finite values: only tensors holding a NaN/inf are named,

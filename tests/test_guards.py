@@ -161,3 +161,74 @@ def test_nan_gate_logits_at_a_few_points_reach_only_their_rays():
     # on at most three rays; a batch-wide transmittance sum made every later ray NaN too
     bad_rays = int(torch.isnan(out.rgb).any(dim=-1).sum())
     assert 1 <= bad_rays <= 3
+
+
+# ---- gradients proven finite by the kernel that made them (moenerf.guards.certify_finite) ----------
+
+
+def _dense_native_grads(scale: float = 1.0):
+    from moenerf.fields import native
+
+    if not native.available():
+        pytest.skip(f"native kernels: {native.reason()}")
+    field = dense()
+    torch.manual_seed(1)
+    x = torch.rand(256, 3) * 2 - 1
+    d = torch.nn.functional.normalize(torch.randn(256, 3), dim=-1)
+    rgb, sigma = field(SCENE.aabb[0] + (x + 1) / 2 * (SCENE.aabb[1] - SCENE.aabb[0]), d)
+    (scale * rgb.sum() + sigma.sum()).backward()
+    return field
+
+
+def test_a_native_grid_gradient_is_certified_and_the_guard_skips_only_it(monkeypatch):
+    from moenerf import guards
+
+    field = _dense_native_grads()
+    grids = [field.density_grid.grid.grad, field.feature_grid.grid.grad]
+    assert all(guards.certified_finite(g) for g in grids)
+    assert not any(guards.certified_finite(p.grad) for p in field.rgbnet.parameters())
+    normed = []
+    real = torch._foreach_norm
+    monkeypatch.setattr(torch, "_foreach_norm", lambda ts: normed.extend(ts) or real(ts))
+    assert guards.nonfinite_gradients(field) == []
+    assert len(normed) == len(list(field.rgbnet.parameters()))  # the MLP's gradients only
+    assert not any(t is g for t in normed for g in grids)
+
+
+def test_a_certified_gradient_written_to_afterwards_is_checked_again():
+    from moenerf import guards
+
+    field = _dense_native_grads()
+    grad = field.feature_grid.grid.grad
+    grad.view(-1)[7] = float("nan")  # through a view: the version counter is shared
+    assert not guards.certified_finite(grad)
+    assert guards.nonfinite_gradients(field) == [("feature_grid.grid", 1, grad.numel())]
+    # a part of a certified tensor, or another tensor, is not vouched for
+    field = _dense_native_grads()
+    grad = field.feature_grid.grid.grad
+    assert not guards.certified_finite(grad.view(-1)[1:]) and not guards.certified_finite(grad.clone())
+
+
+@pytest.mark.parametrize("scale", [float("nan"), float("inf"), 1e38])
+def test_an_upstream_gradient_that_could_overflow_is_not_certified(scale):
+    # NaN or inf upstream values, or finite ones whose sum could round past the float32 maximum in
+    # a cell: the guard reads the grid's gradient itself
+    from moenerf import guards
+
+    field = _dense_native_grads(scale)
+    assert guards.certified_finite(field.density_grid.grid.grad)  # its upstream (sigma) is finite
+    assert not guards.certified_finite(field.feature_grid.grid.grad)
+    bad = dict((name, count) for name, count, _ in guards.nonfinite_gradients(field))
+    if scale != 1e38:
+        assert bad["feature_grid.grid"] > 0
+
+
+def test_the_certificate_bounds():
+    from moenerf import guards
+
+    g = torch.zeros(10)
+    assert guards.certify_finite(g, 1.0, 8) and guards.certified_finite(g)
+    assert not guards.certify_finite(g, float("nan"), 8) and not guards.certified_finite(g)  # and it drops the old record
+    assert not guards.certify_finite(g, torch.finfo(torch.float32).max / 3, 8)
+    assert not guards.certify_finite(g, 1.0, 2**24)  # too many additions a cell for the rounding bound
+    assert not guards.certify_finite(g.double(), 1.0, 8)

@@ -37,6 +37,8 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from moenerf.guards import certify_finite
+
 SOURCES = tuple(Path(__file__).with_name(n) for n in ("trilinear.c", "render.c"))
 # no fused multiply-adds (clang contracts even in ISO C modes): the read record must repeat the
 # PyTorch path's separately rounded double operations exactly
@@ -173,6 +175,13 @@ class _Trilinear(torch.autograd.Function):
         wanted = [g.contiguous() if g is not None and ctx.needs_input_grad[1 + i] else None for i, g in enumerate(gouts)]
         grads = [xn.new_zeros(*ctx.shape, c) if g is not None else None for g, c in zip(wanted, ctx.channels)]
         _run(_lib.moenerf_trilinear_backward, xn, ctx.shape, wanted, ctx.channels, grads)
+        for g, grad in zip(wanted, grads):
+            if grad is not None:
+                # every cell: from zero, at most 8 additions a point of g times a corner weight
+                # (a point's weights on one cell sum to at most 1); finite when g's absolute sum
+                # says so, and the training guard then skips its norm over the whole grid
+                # (moenerf.guards.certify_finite)
+                certify_finite(grad, float(torch.linalg.vector_norm(g, 1, dtype=torch.float64)), 8 * g.shape[0])
         return (None, *grads)
 
 
