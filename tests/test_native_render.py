@@ -188,3 +188,38 @@ def test_the_encoding_rows_are_the_torch_path_s_values(num_freqs):
     (positional_encoding(xg, num_freqs) * g).sum().backward()
     (_torch_path(positional_encoding, xr, num_freqs) * g).sum().backward()
     assert torch.equal(xg.grad, xr.grad)
+
+
+@needs_native
+@pytest.mark.parametrize("m", [1, 2, 3, 5, 64])
+def test_the_top_k_order_is_the_stable_descending_sort_s(m):
+    # ties (values on a coarse lattice), NaN, +-inf and -0.0 against 0.0: the same first k indices
+    gen = torch.Generator().manual_seed(m)
+    probs = torch.randint(-2, 3, (2000, m), generator=gen).float() / 2
+    probs[::7, 0] = float("nan")
+    probs[::11, -1] = float("nan")
+    probs[::13, m // 2] = float("inf")
+    probs[::17, 0] = -float("inf")
+    probs[::5, m // 2] = -0.0
+    probs[::3, 0] = 0.0
+    probs = torch.cat([probs, torch.softmax(torch.randn(500, m, generator=gen), dim=1)])
+    expected = torch.sort(probs, dim=1, descending=True, stable=True).indices
+    for k in sorted({1, min(2, m), m}):
+        assert torch.equal(native.top_k_order(probs, k), expected[:, :k])
+
+
+@needs_native
+def test_top_k_routes_the_same_with_and_without_the_native_order(monkeypatch):
+    from moenerf.moe.router import top_k
+
+    probs = torch.softmax(torch.randn(300, 3), dim=1).requires_grad_()
+    probs_ties = torch.tensor([[0.25, 0.5, 0.25], [1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0]])
+    for p in (probs, probs_ties):
+        fast = top_k(p, 2, renormalize=True)
+        monkeypatch.setattr(native, "applies_to_top_k", lambda probs: False)
+        slow = top_k(p, 2, renormalize=True)
+        monkeypatch.undo()
+        assert torch.equal(fast[1], slow[1]) and torch.equal(fast[0], slow[0])
+    values, _ = top_k(probs, 1)
+    values.sum().backward()  # the gathered values carry the gate's gradient
+    assert probs.grad is not None and (probs.grad.sum(1) == 1).all()

@@ -1,7 +1,8 @@
 """Native (C) kernels for the CPU, each with a pure-PyTorch fallback: trilinear lookups of dense
 grids (``trilinear.c``), and the renderer's ray sampling through an occupancy grid and per-ray
 exclusive sums (``render.c``, :func:`sample_occupied`, :func:`segment_exclusive_sum`: the
-PyTorch path's operations in the same order, so the same values).
+PyTorch path's operations in the same order, so the same values), and the router's top-k order
+(:func:`top_k_order`: the stable descending sort's indices).
 
 A dense expert's two lookups per point -- the density grid (one channel, ``grid_sample``) and
 the 12-channel feature grid (``embedding_bag`` forward, a sort and eight weighted bags
@@ -117,6 +118,8 @@ def load() -> ctypes.CDLL | None:
     lib.moenerf_sample_occupied.restype = i64
     lib.moenerf_encoding_rows.argtypes = [i64, i64, i64, vp, ptrs, ptrs, vp]
     lib.moenerf_encoding_rows.restype = None
+    lib.moenerf_top_k_order.argtypes = [vp, i64, i64, i64, vp]
+    lib.moenerf_top_k_order.restype = None
     for fn in (lib.moenerf_segment_exclusive_sum, lib.moenerf_segment_exclusive_sum_backward):
         fn.argtypes = [vp, vp, i64, vp]
         fn.restype = None
@@ -291,6 +294,26 @@ def encoding_rows(x: Tensor, sins: list[Tensor], coss: list[Tensor], out: Tensor
     p, d, n = x.shape[0], x.shape[1], len(sins)
     _lib.moenerf_encoding_rows(p, d, n, _ptr(parts[0]), _pointers(parts[1 : 1 + n]), _pointers(parts[1 + n :]),
                                _ptr(out))
+
+
+TOP_K_MAX_EXPERTS = 64
+
+
+def top_k_order(probs: Tensor, k: int) -> Tensor:
+    """The int64 [N, k] indices of each row's k largest values of ``probs`` [N, M], descending,
+    ties in index order and NaN first: ``torch.sort(probs, descending=True, stable=True)``'s first
+    k indices, in one C pass (an insertion sort per row).  Call only where :func:`applies_to_top_k`."""
+    probs = probs.detach().contiguous()
+    n, m = probs.shape
+    out = torch.empty(n, k, dtype=torch.int64)
+    _lib.moenerf_top_k_order(_ptr(probs), n, m, k, _ptr(out))
+    return out
+
+
+def applies_to_top_k(probs: Tensor) -> bool:
+    """CPU float32 [N, M] with M <= 64."""
+    return (probs.device.type == "cpu" and probs.dtype == torch.float32 and probs.dim() == 2
+            and probs.shape[1] <= TOP_K_MAX_EXPERTS and available())
 
 
 def applies_to_encoding(x: Tensor, out: Tensor) -> bool:

@@ -7,6 +7,8 @@
  * Single-threaded, called through ctypes, like trilinear.c.
  */
 #include <stdint.h>
+#include <string.h>
+#include <math.h>
 
 /* The samples of R rays that an occupancy grid keeps, written packed (sorted by ray) into the
  * outputs, which hold room for every sample; returns how many were written.
@@ -100,6 +102,34 @@ void moenerf_encoding_rows(int64_t P, int64_t D, int64_t L, const float *restric
                 row[D + i * L + l] = s[i];
                 row[D + D * L + i * L + l] = c[i];
             }
+        }
+    }
+}
+
+/* A float as an int32 in the same order (NaN above +inf, -0 equal to +0): sign and magnitude bits
+ * read as an int order the non-negative floats; a negative float's magnitude bits are flipped. */
+static inline int32_t ordered_key(float v) {
+    if (isnan(v)) return INT32_MAX;
+    if (v == 0.0f) v = 0.0f;
+    int32_t b;
+    memcpy(&b, &v, sizeof b);
+    return b >= 0 ? b : (int32_t)(b ^ 0x7FFFFFFF);
+}
+
+/* The router's top-k (moenerf/moe/router.py, top_k): for each row of probs [N, M], the indices of
+ * its k largest values in descending order, ties in index order, a NaN before any number -- what
+ * a stable descending sort of the row gives in its first k places.  Each entry's place is the
+ * number of entries ranked before it (larger, or equal with a lower index): M^2 comparisons
+ * without branches (M is a handful of experts).  Indices only: the caller gathers the values. */
+void moenerf_top_k_order(const float *restrict probs, int64_t N, int64_t M, int64_t K, int64_t *restrict out) {
+    int32_t key[64];
+    for (int64_t n = 0; n < N; ++n) {
+        const float *row = probs + n * M;
+        for (int64_t i = 0; i < M; ++i) key[i] = ordered_key(row[i]);
+        for (int64_t i = 0; i < M; ++i) {
+            int64_t place = 0;
+            for (int64_t j = 0; j < M; ++j) place += (key[j] > key[i]) | ((key[j] == key[i]) & (j < i));
+            if (place < K) out[n * K + place] = i;
         }
     }
 }
