@@ -208,8 +208,9 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
                     raise StageFailed(exc.stage, RuntimeError(exc.text)) from None
                 outputs[spec.name] = out
                 finished.append((spec.name, out, time.perf_counter() - t0))
-            # the freed workers get their next stages before the parent's bookkeeping (on_done tags
-            # the pipeline's MLflow run: about a quarter of a second a stage, which they waited)
+            # the freed workers get their next stages before the parent's bookkeeping: on_done tags
+            # the pipeline's MLflow run (4-14 ms a stage against a local SQLite store, a round trip
+            # to a tracking server in the compose stack), which no worker needs to wait for
             if pending:
                 submit_ready()
             for name, out, seconds in finished:

@@ -338,8 +338,8 @@ class _InstantPool:
 
 
 def test_a_freed_worker_gets_its_next_stage_before_the_parent_records_the_finished_one(base_cfg, tmp_path):
-    # on_done tags the pipeline's MLflow run (a quarter of a second a stage on SQLite): the next
-    # stage must not wait for it
+    # on_done tags the pipeline's MLflow run (milliseconds on SQLite, a round trip to a tracking
+    # server): the next stage must not wait for it
     from types import SimpleNamespace
 
     from pipelines.executor import _run_parallel
