@@ -38,12 +38,18 @@ class _WorkerStageError(RuntimeError):
 
 
 _QUEUE = None  # the worker's end of the progress queue (set by _init_worker)
+_ENDS_NOW = False  # a worker: _end_now is its last exit handler (set by _init_worker)
 
 
 def _init_worker(queue, warm: bool, parent_pid: int) -> None:
     global _QUEUE
     _QUEUE = queue
     _exit_with_parent(parent_pid)
+    import atexit
+
+    global _ENDS_NOW
+    atexit.register(_end_now)  # registered first, so it runs after every other exit handler
+    _ENDS_NOW = True
     if queue is not None:  # the parent draws live lines: what a worker prints goes above them
         import sys
 
@@ -55,6 +61,22 @@ def _init_worker(queue, warm: bool, parent_pid: int) -> None:
 
 
 PARENT_POLL_S = 1.0
+
+
+def _end_now() -> None:
+    """A worker's last exit handler: its streams flushed, the process ends without tearing down the
+    interpreter.  With torch and MLflow loaded the teardown took 2.1-2.5 s, which the pipeline spent
+    waiting in the pool's shutdown after its last stage; nothing a stage wrote depends on it (runs
+    ended, files closed, the progress queue's feeder joined by multiprocessing before the exit
+    handlers run)."""
+    import sys
+
+    for stream in (sys.stdout, sys.stderr, sys.__stdout__, sys.__stderr__):
+        try:
+            stream.flush()
+        except Exception:  # a closed or detached stream: nothing left to flush
+            pass
+    os._exit(0)
 
 
 def _exit_with_parent(parent: int) -> None:

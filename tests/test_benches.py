@@ -88,6 +88,20 @@ def test_the_view_runs_bench_prints_both_ways_their_ratio_and_that_they_agree():
     assert bad.returncode != 0 and "--samples must be" in bad.stderr and "Traceback" not in bad.stderr
 
 
+def test_the_step_phases_bench_prints_each_phase_and_both_guards():
+    # one process importing torch, a toy mixture: a few seconds
+    out = subprocess.run([sys.executable, "bench/bench_step_phases.py", "--voxels", "4096", "--hidden", "8", "--experts", "2",
+                          "--top-k", "1", "--rays", "32", "--steps", "3", "--warmup", "1"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    phases = {line.split("  ")[0].strip(): line.split()[-2] for line in out.stdout.splitlines()[3:] if line.endswith("%")}
+    assert set(phases) == {"rays", "sample", "skip", "field", "composite+loss", "backward", "guard",
+                           "guard, every gradient", "adam"}, out.stdout
+    assert all(float(v) >= 0 for v in phases.values())
+    tail = out.stdout.split("with every gradient normed (")[1]
+    assert float(tail.split("x)")[0]) > 0 and "mixture M=2 k=1" in out.stdout and "peak RSS" in tail
+
+
 def test_the_training_step_bench_refuses_native_with_a_baseline():
     out = subprocess.run([sys.executable, "bench/bench_train_step.py", "--native", "--baseline", "HEAD"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)

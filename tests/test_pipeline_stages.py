@@ -213,6 +213,7 @@ def test_the_stage_pool_starts_its_workers_when_made(method, monkeypatch):
         started = {p.pid for p in mp.active_children()} - before  # no stage submitted yet
         assert len(started) == 2 and workers.queue is None
         assert workers.pool.submit(_pid).result(timeout=120) in started  # the stages run on those workers
+        assert workers.pool.submit(_ends_now).result(timeout=120)  # and end without the interpreter's teardown
     assert not started & {p.pid for p in mp.active_children()}  # leaving the pool ends them
 
 
@@ -220,6 +221,12 @@ def _pid() -> int:
     import os
 
     return os.getpid()
+
+
+def _ends_now() -> bool:
+    import pipelines.executor as executor
+
+    return executor._ENDS_NOW
 
 
 def test_the_workers_training_steps_reach_the_parents_stderr(base_cfg, tmp_path, fake_stages, monkeypatch, capsys):
@@ -360,3 +367,29 @@ def test_a_freed_worker_gets_its_next_stage_before_the_parent_records_the_finish
             assert events[i - 1][0] == "submit" and events[i - 1][1] != name, events[i - 2 : i + 1]
     first_done = next(i for i, e in enumerate(events) if e[0] == "done")
     assert events[:first_done] == [("submit", events[0][1]), ("submit", events[1][1])]
+
+
+_EXIT_SCRIPT = """
+import atexit, sys
+from pipelines.executor import _end_now
+atexit.register(_end_now)
+atexit.register(lambda: sys.stdout.write("later handler ran; "))
+sys.stdout.write("unflushed output")
+sys.stderr.write("unflushed error")
+"""
+
+
+def test_a_worker_ends_without_the_interpreter_teardown_after_its_exit_handlers_and_loses_no_output(tmp_path):
+    # _end_now is what _init_worker registers first: the handlers registered after it still run,
+    # the buffered streams reach their pipes, and the process ends with status 0
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "worker.py"
+    script.write_text(_EXIT_SCRIPT)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0
+    assert done.stdout == "unflushed outputlater handler ran; " and done.stderr == "unflushed error"
