@@ -6,7 +6,8 @@ The field holds a ball of matter with random features in the built-in scenes' bo
 draws ``--rays`` random rays through the box and runs what ``moenerf.train.train_field`` runs,
 timed phase by phase (single-threaded by default, as a pipeline stage runs):
 
-* sample: the renderer's samples along the rays (``render.sample_occupied``, no occupancy grid);
+* sample: the renderer's samples along the rays (``render.sample_occupied``) through an occupancy
+  grid refreshed from the field once before timing, as the trainer's;
 * skip: the two-stage empty-space skip (``render.skip_empty``);
 * field: the field's forward on the kept samples;
 * composite+loss: compositing and the MSE, the field's reported losses;
@@ -43,7 +44,8 @@ from moenerf.guards import gradient_problem  # noqa: E402
 from moenerf.losses import photometric_loss  # noqa: E402
 from moenerf.moe import MoEConfig, build_moe  # noqa: E402
 from moenerf.render import RenderSettings, composite, sample_occupied, skip_empty, step_from_voxels  # noqa: E402
-from moenerf.train import build_optimizer  # noqa: E402
+from moenerf.occupancy import OccupancyGrid  # noqa: E402
+from moenerf.train import TrainConfig, build_optimizer  # noqa: E402
 
 # The built-in diffuse scene's box (a non-cubic one, like most scenes).
 AABB = [[-1.05, -1.05, -0.65], [1.05, 1.05, 0.49]]
@@ -95,6 +97,10 @@ def main() -> None:
     step = step_from_voxels(torch.tensor(AABB), finest.resolution()["voxel_grid"], 0.5)
     settings = field.adopt_render_settings(RenderSettings(step, 0.0, 10.0, (1.0, 1.0, 1.0), 1e-4))
     optimizer = build_optimizer(field)
+    occupancy = OccupancyGrid(field.aabb, TrainConfig.occupancy_resolution)
+    field.eval()
+    occupancy.update(field.skip_density, settings.step_size, settings.skip_threshold)
+    field.train()
     gen = torch.Generator().manual_seed(0)
     times: dict[str, list[float]] = defaultdict(list)
     samples = []
@@ -107,7 +113,7 @@ def main() -> None:
         colours = torch.rand(args.rays, 3, generator=gen)
         t1 = time.perf_counter()
         smp = sample_occupied(origins, dirs, field.aabb, settings.near, settings.far, settings.step_size,
-                              settings.max_samples, torch.rand(args.rays, generator=gen), None)
+                              settings.max_samples, torch.rand(args.rays, generator=gen), occupancy)
         t2 = time.perf_counter()
         smp = skip_empty(field, smp, settings.skip_threshold)
         t3 = time.perf_counter()
