@@ -48,9 +48,9 @@ def check_finite_field(field: nn.Module, what: str) -> None:
 # A kernel that makes a gradient can often prove it finite from much less than the gradient: a
 # grid's gradient from a trilinear backward (moenerf/fields/native) is, cell by cell, a float
 # sum of upstream values times weights in [0, 1], so every cell is finite when the upstream
-# values' absolute sum is finite and far enough below the float32 maximum (below, with the
-# rounding bound).  The guard's per-step norm then skips that tensor -- for a dense expert, a
-# pass over its whole grids (millions of values) replaced by one over the points' values.
+# values' absolute sum is finite and far enough below the float32 maximum (how far: the rounding
+# bound below).  The guard's per-step norm then skips that tensor -- for a dense expert, a pass
+# over its whole grids (millions of values) replaced by one over the points' values.
 
 # FLT_MAX / 4: n additions (rounded to nearest) of products (each rounded once) give at most
 # (1 + 2^-24)^(n + 1) times the exact sum of the products' magnitudes, under e < 4 for n < 2^24

@@ -42,12 +42,11 @@ _ENDS_NOW = False  # a worker: _end_now is its last exit handler (set by _init_w
 
 
 def _init_worker(queue, warm: bool, parent_pid: int) -> None:
-    global _QUEUE
-    _QUEUE = queue
-    _exit_with_parent(parent_pid)
+    global _QUEUE, _ENDS_NOW
     import atexit
 
-    global _ENDS_NOW
+    _QUEUE = queue
+    _exit_with_parent(parent_pid)
     atexit.register(_end_now)  # registered first, so it runs after every other exit handler
     _ENDS_NOW = True
     if queue is not None:  # the parent draws live lines: what a worker prints goes above them
@@ -68,7 +67,7 @@ def _end_now() -> None:
     interpreter.  With torch and MLflow loaded the teardown took 2.1-2.5 s, which the pipeline spent
     waiting in the pool's shutdown after its last stage; nothing a stage wrote depends on it (runs
     ended, files closed, the progress queue's feeder joined by multiprocessing before the exit
-    handlers run)."""
+    handlers run).  The status is 0 whatever the exit was: no one reads a pool worker's."""
     import sys
 
     for stream in (sys.stdout, sys.stderr, sys.__stdout__, sys.__stderr__):

@@ -44,7 +44,7 @@ def top_k(probs: Tensor, k: int, renormalize: bool = False) -> tuple[Tensor, Ten
     if k == m:
         values = probs
         indices = torch.arange(m, device=probs.device).expand(n, m)
-    elif native.applies_to_top_k(probs):  # the same indices; on three experts about 20x faster than the sort
+    elif native.applies_to_top_k(probs):  # the same indices; on three experts about 2x faster than the sort
         indices = native.top_k_order(probs, k)
         values = probs.gather(1, indices)
     else:

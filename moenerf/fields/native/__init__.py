@@ -302,7 +302,8 @@ TOP_K_MAX_EXPERTS = 64
 def top_k_order(probs: Tensor, k: int) -> Tensor:
     """The int64 [N, k] indices of each row's k largest values of ``probs`` [N, M], descending,
     ties in index order and NaN first: ``torch.sort(probs, descending=True, stable=True)``'s first
-    k indices, in one C pass (an insertion sort per row).  Call only where :func:`applies_to_top_k`."""
+    k indices, in one C pass (each entry's place in its row counted by comparisons).  Call only where
+    :func:`applies_to_top_k`."""
     probs = probs.detach().contiguous()
     n, m = probs.shape
     out = torch.empty(n, k, dtype=torch.int64)
