@@ -14,7 +14,7 @@ timed phase by phase (single-threaded by default, as a pipeline stage runs):
 * backward, adam (``moenerf.train.build_optimizer``);
 * guard: ``moenerf.guards.gradient_problem`` as the trainer calls it (certified grid gradients
   skipped), and "guard, every gradient": one fused norm over every gradient, what the guard did
-  before the certificates -- on the same gradients, right after it, so the two share the step.
+  before the certificates -- on the same gradients, each of the two first in every other step.
 
 Per phase the median over ``--steps`` steps after ``--warmup``; the peak RSS at the end.
 
@@ -105,7 +105,6 @@ def main() -> None:
     times: dict[str, list[float]] = defaultdict(list)
     samples = []
     for i in range(args.warmup + args.steps):
-        t = {}
         t0 = time.perf_counter()
         origins = (torch.rand(args.rays, 3, generator=gen) * 2 - 1) * 3.0
         target = torch.rand(args.rays, 3, generator=gen) * 1.6 - 0.8
@@ -127,14 +126,17 @@ def main() -> None:
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         t6 = time.perf_counter()
-        assert gradient_problem(i, loss, {"mse": mse}, field) is None
-        t7 = time.perf_counter()
-        assert norm_every_gradient(field)
+        guards = {}
+        for name in (("guard", "guard, every gradient") if i % 2 == 0 else ("guard, every gradient", "guard")):
+            start = time.perf_counter()  # the two guards in turn first, so neither always reads a warmer cache
+            assert (gradient_problem(i, loss, {"mse": mse}, field) is None if name == "guard" else norm_every_gradient(field))
+            guards[name] = time.perf_counter() - start
         t8 = time.perf_counter()
         optimizer.step()
         t9 = time.perf_counter()
         t = {"rays": t1 - t0, "sample": t2 - t1, "skip": t3 - t2, "field": t4 - t3, "composite+loss": t5 - t4,
-             "backward": t6 - t5, "guard": t7 - t6, "guard, every gradient": t8 - t7, "adam": t9 - t8}
+             "backward": t6 - t5, "guard": guards["guard"], "guard, every gradient": guards["guard, every gradient"],
+             "adam": t9 - t8}
         if i >= args.warmup:
             for k, v in t.items():
                 times[k].append(v)

@@ -6,6 +6,7 @@ through a queue, read between the waits for finished stages."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from pathlib import Path
@@ -201,6 +202,7 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
     pending = list(plan.stages)
     order = {s.name: i for i, s in enumerate(plan.stages)}
     running: dict[Any, tuple[Any, float]] = {}
+
     def submit_ready() -> None:
         ready = sorted((s for s in pending if all(d in outputs for d in s.deps)),
                        key=lambda s: (_PRIORITY.get(s.kind, 9), -order[s.name] if s.kind in _REVERSED else order[s.name]))
@@ -213,10 +215,8 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
             running[fut] = (spec, time.perf_counter())
 
     try:
-        while pending or running:
-            submit_ready()
-            if not running:
-                raise RuntimeError(f"stages {[s.name for s in pending]} wait for inputs that no stage produces")
+        submit_ready()
+        while running:
             done, _ = cf.wait(running, timeout=POLL_S if board is not None else None, return_when=cf.FIRST_COMPLETED)
             if board is not None:
                 board.drain(queue)
@@ -232,15 +232,14 @@ def _run_parallel(plan: Plan, outputs: dict[str, dict[str, Any]], workdir: Path,
             # the freed workers get their next stages before the parent's bookkeeping: on_done tags
             # the pipeline's MLflow run (4-14 ms a stage against a local SQLite store, a round trip
             # to a tracking server in the compose stack), which no worker needs to wait for
-            if pending:
-                submit_ready()
+            submit_ready()
             for name, out, seconds in finished:
                 if board is not None:
                     board.finish(queue, name)  # its start shown; later events of it dropped
-                    with board.above():
-                        on_done(name, out, seconds)
-                else:
+                with board.above() if board is not None else contextlib.nullcontext():
                     on_done(name, out, seconds)
+        if pending:
+            raise RuntimeError(f"stages {[s.name for s in pending]} wait for inputs that no stage produces")
     except BaseException:
         for fut in running:
             fut.cancel()

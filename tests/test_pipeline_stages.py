@@ -393,3 +393,17 @@ def test_a_worker_ends_without_the_interpreter_teardown_after_its_exit_handlers_
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0
     assert done.stdout == "unflushed outputlater handler ran; " and done.stderr == "unflushed error"
+
+
+def test_stages_whose_inputs_no_stage_produces_fail_the_pipeline_by_name(base_cfg, tmp_path):
+    from types import SimpleNamespace
+
+    from pipelines.executor import _run_parallel
+
+    plan = build_plan(_cfg(base_cfg, tmp_path))
+    headless = SimpleNamespace(stages=[s for s in plan.stages if s.name != "scene"])  # every stage needs the scene
+    events: list = []
+    workers = SimpleNamespace(jobs=2, pool=_InstantPool(events), queue=None)
+    with pytest.raises(RuntimeError, match=r"wait for inputs that no stage produces") as info:
+        _run_parallel(headless, {}, tmp_path, None, True, workers, 1, lambda *a: events.append("done"))
+    assert "pretrain/expert0" in str(info.value) and events == []

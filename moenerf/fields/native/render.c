@@ -122,7 +122,7 @@ static inline int32_t ordered_key(float v) {
  * number of entries ranked before it (larger, or equal with a lower index): M^2 comparisons
  * without branches (M is a handful of experts).  Indices only: the caller gathers the values. */
 void moenerf_top_k_order(const float *restrict probs, int64_t N, int64_t M, int64_t K, int64_t *restrict out) {
-    int32_t key[64];
+    int32_t key[64]; /* M <= 64: TOP_K_MAX_EXPERTS in __init__.py */
     for (int64_t n = 0; n < N; ++n) {
         const float *row = probs + n * M;
         for (int64_t i = 0; i < M; ++i) key[i] = ordered_key(row[i]);
